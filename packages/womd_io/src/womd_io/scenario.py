@@ -24,6 +24,7 @@ F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
 I32 = npt.NDArray[np.int32]
 I8 = npt.NDArray[np.int8]
+U16 = npt.NDArray[np.uint16]
 B = npt.NDArray[np.bool_]
 
 
@@ -208,6 +209,10 @@ class Tracks:
     velocity_x: F32
     velocity_y: F32
     valid: B
+    # [N, T] bitmask of the ObjectState fields present on the wire (bit f set when field
+    # number f was written), kept so that a decoded scenario re-encodes to the identical
+    # message; None means the canonical WOMD pattern (see womd_io.codec.default_presence).
+    present: U16 | None = None
 
     def __post_init__(self) -> None:
         n = self.object_id.shape[0]
@@ -222,6 +227,8 @@ class Tracks:
         ):  # fmt: skip
             if getattr(self, name).shape != shape:
                 raise ValueError(f"{name} must have shape {shape}, got {getattr(self, name).shape}")
+        if self.present is not None and self.present.shape != shape:
+            raise ValueError(f"present must have shape {shape}, got {self.present.shape}")
 
     @property
     def num_tracks(self) -> int:

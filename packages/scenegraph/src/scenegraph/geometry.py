@@ -1,0 +1,42 @@
+"""Edge geometry: the sender's pose in the receiver's frame.
+
+For an edge ``j -> i`` (paper, Sec. "Edge Encoding"): ``[dx, dy] = R(-theta_i)(p_j - p_i)`` and
+``cos``, ``sin`` of ``wrap(theta_j - theta_i)`` (the wrap does not change cos/sin). Computed in
+float64 from the global poses (WOMD coordinates are offset by kilometres), stored as float32.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+
+
+def wrap_angle(a: npt.ArrayLike) -> F64:
+    """Angles mapped to ``(-pi, pi]``."""
+    a = np.asarray(a, dtype=np.float64)
+    out: F64 = np.pi - np.mod(np.pi - a, 2.0 * np.pi)
+    return out
+
+
+def edge_attr(
+    src_pose: F64, dst_pose: F64, src: npt.NDArray[np.int64], dst: npt.NDArray[np.int64]
+) -> npt.NDArray[np.float32]:
+    """``[E, 4]`` float32 ``[dx, dy, cos, sin]`` for edges ``src[e] -> dst[e]``.
+
+    ``src_pose`` / ``dst_pose`` ``[N, 3]`` float64 (x, y, heading) of the two node sets.
+    """
+    ps = src_pose[src]
+    pd = dst_pose[dst]
+    c = np.cos(pd[:, 2])
+    s = np.sin(pd[:, 2])
+    dx = ps[:, 0] - pd[:, 0]
+    dy = ps[:, 1] - pd[:, 1]
+    dth = ps[:, 2] - pd[:, 2]
+    out = np.empty((src.shape[0], 4), dtype=np.float32)
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = -s * dx + c * dy
+    out[:, 2] = np.cos(dth)
+    out[:, 3] = np.sin(dth)
+    return out

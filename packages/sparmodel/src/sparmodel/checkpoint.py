@@ -1,0 +1,164 @@
+"""Checkpoints: plain tensors and Python types only, loadable with ``torch.load(weights_only=True)``.
+
+Layout of the saved dict (``format`` = :data:`CHECKPOINT_FORMAT`):
+
+``model`` state dict; ``config`` the :class:`ModelConfig` as a JSON string; ``optimizer`` /
+``scheduler`` state dicts or ``None``; ``epoch`` (epochs completed), ``global_step``;
+``sampler`` (``SceneBatchSampler.state_dict()``); ``rng`` (python, numpy, torch, cuda states as
+tensors/tuples); ``train_config`` (JSON string); ``git_revision``; ``metrics`` (JSON string).
+Writes go to a temporary name in the same directory, then ``os.replace``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sparmodel.config import ModelConfig
+
+CHECKPOINT_FORMAT = 1
+
+
+def unwrap(model: nn.Module) -> nn.Module:
+    """The module inside DistributedDataParallel / torch.compile wrappers."""
+    while hasattr(model, "module") or hasattr(model, "_orig_mod"):
+        model = getattr(model, "module", None) or model._orig_mod
+    return model
+
+
+def git_revision(start: str | Path | None = None) -> str | None:
+    """``git rev-parse HEAD`` of the tree holding this package (``-dirty`` when modified)."""
+    cwd = Path(start) if start is not None else Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, timeout=10
+        )
+        if rev.returncode != 0:
+            return None
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=cwd, capture_output=True, text=True, timeout=10,
+        )
+        suffix = "-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else ""
+        return rev.stdout.strip() + suffix
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy, torch (and CUDA) RNG states as weights_only-safe objects."""
+    np_state = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": random.getstate(),
+        "numpy": {
+            "kind": str(np_state[0]),
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`rng_state`."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state(
+        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+         n["cached_gaussian"])
+    )
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _atomic_save(obj: dict[str, Any], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: nn.Module,
+    config: ModelConfig,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    epoch: int = 0,
+    global_step: int = 0,
+    sampler: dict[str, int] | None = None,
+    train_config: dict[str, Any] | None = None,
+    metrics: dict[str, Any] | None = None,
+    include_rng: bool = True,
+) -> Path:
+    """Write a checkpoint atomically; returns its path."""
+    path = Path(path)
+    obj: dict[str, Any] = {
+        "format": CHECKPOINT_FORMAT,
+        "model": unwrap(model).state_dict(),
+        "config": config.to_json(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "epoch": int(epoch),
+        "global_step": int(global_step),
+        "sampler": dict(sampler) if sampler is not None else None,
+        "rng": rng_state() if include_rng else None,
+        "train_config": json.dumps(train_config, sort_keys=True, default=str)
+        if train_config is not None
+        else None,
+        "git_revision": git_revision(),
+        "metrics": json.dumps(metrics, sort_keys=True) if metrics is not None else None,
+    }
+    _atomic_save(obj, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The checkpoint dict (``torch.load(weights_only=True)``); clear errors for bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - re-raised with the file name
+        raise ValueError(f"checkpoint {path}: cannot be read ({exc})") from exc
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"checkpoint {path}: not a sparmodel checkpoint (no model/config)")
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(
+            f"checkpoint {path}: format {ckpt.get('format')} != supported {CHECKPOINT_FORMAT}"
+        )
+    return ckpt
+
+
+def load_model(
+    path: str | Path, map_location: str | torch.device = "cpu"
+) -> tuple[nn.Module, ModelConfig]:
+    """``(SparSceneModel in eval mode, ModelConfig)`` from a checkpoint file."""
+    from sparmodel.model import SparSceneModel
+
+    ckpt = load_checkpoint(path, map_location)
+    config = ModelConfig.from_json(ckpt["config"])
+    model = SparSceneModel(config)
+    model.load_state_dict(ckpt["model"])
+    model.to(map_location)
+    model.eval()
+    return model, config

@@ -1,0 +1,76 @@
+"""``sparmodel demo``: call :func:`register` on the sparmodel CLI app (``sparmodel.cli``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional  # noqa: UP035 - typer reads the annotation at runtime
+
+import typer
+
+DEMO_HELP = """Run the whole pipeline on this machine's CPU in a few minutes: generate synthetic
+WOMD-format shards, convert them to Parquet, build the sparse scene graphs, train the cpu-small
+SparScene model for --minutes, evaluate it on held-out synthetic scenes against constant
+velocity with the official WOMD metrics, and write a report folder (metrics table, training
+curve, prediction pictures). When the real WOMD sample is found (--womd PATH, else
+$SPARSCENE_DATA/womd or ../shared/data/womd next to the repository) its scene is drawn too.
+
+Example:
+
+  sparmodel demo --out demo_out --minutes 4 --scenes 300 --seed 0
+
+The report is demo_out/report/metrics.md; the headline line gives held-out minFDE@8s of the
+model against constant velocity.
+"""
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``demo`` command to ``app``."""
+
+    @app.command("demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 4")
+    def demo_cmd(
+        out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (created)"),
+        minutes: Optional[float] = typer.Option(  # noqa: UP045
+            None, "--minutes", min=0.05, help="training budget in minutes of CPU wall time"
+        ),
+        scenes: Optional[int] = typer.Option(  # noqa: UP045
+            None, "--scenes", min=2, help="synthetic scenes in all (20 % held out, at least 8)"
+        ),
+        womd: Optional[Path] = typer.Option(  # noqa: UP045
+            None, "--womd", help="real WOMD TFRecord (or folder) to draw predictions on"
+        ),
+        no_womd: bool = typer.Option(False, "--no-womd", help="do not look for the real sample"),
+        seed: int = typer.Option(0, "--seed", help="seed of data, initialisation and batches"),
+        pictures: Optional[int] = typer.Option(  # noqa: UP045
+            None, "--pictures", min=0, help="held-out scenes drawn"
+        ),
+        require_target: bool = typer.Option(
+            False, "--require-target",
+            help="exit with status 3 when minFDE@8s is not 15 % below constant velocity",
+        ),  # fmt: skip
+        progress: bool = typer.Option(True, help="show progress"),
+    ) -> None:
+        from rich.console import Console
+
+        from sparmodel.demo import DemoConfig, run_demo, with_overrides
+
+        console = Console(stderr=True)
+        try:
+            cfg = with_overrides(
+                DemoConfig(out=out, seed=seed, womd=womd, search_womd=not no_womd),
+                minutes=minutes, scenes=scenes, pictures=pictures,
+            )  # fmt: skip
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from exc
+        if womd is not None and not womd.exists():
+            raise typer.BadParameter(f"--womd {womd}: no such file or folder")
+        result = run_demo(cfg, console=console, progress=progress)
+        h = result.headline
+        style = "bold green" if h.reached else "bold yellow"
+        console.print(f"[{style}]{h.sentence()}")
+        console.print(
+            f"report: {result.report_dir} ({len(result.files)} files); total "
+            f"{result.timings['total']:.0f} s"
+        )
+        typer.echo(str(result.report_dir / "metrics.md"))
+        if require_target and not h.reached:
+            raise typer.Exit(3)

@@ -1,0 +1,153 @@
+"""SparSceneModel: encoders -> TiL -> L2A -> A2A -> type-specific multi-modal decoders.
+
+Paper Sec. III.C-III.F. The whole (collated) batch is one block-diagonal graph: no Python loop
+over scenes or agents; the only loop over groups is over the three decoders (vehicle,
+pedestrian, cyclist), which select their agents with ``index_select``.
+
+Decoder routing (WOMD ``ObjectType`` code -> decoder): VEHICLE (1) -> vehicle, PEDESTRIAN (2) ->
+pedestrian, CYCLIST (3) -> cyclist, UNSET (0) and OTHER (4) -> vehicle (WOMD never asks to
+predict them; they still get a trajectory so every agent row is filled).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from sparmodel.attention import GatedGraphAttention
+from sparmodel.batch import RELATION_IDS, GraphBatch
+from sparmodel.config import ModelConfig
+from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
+
+DECODER_NAMES = ("vehicle", "pedestrian", "cyclist")
+#: WOMD ObjectType code (0..4) -> index into DECODER_NAMES
+DECODER_OF_TYPE = (0, 0, 1, 2, 0)
+
+
+@dataclass
+class ModelOutput:
+    """``trajectories`` ``[Na, M, F, 2]`` in each agent's frame (metres);
+    ``scores`` ``[Na, M]`` mode logits when ``ModelConfig.mode_scores`` else ``None``."""
+
+    trajectories: torch.Tensor
+    scores: torch.Tensor | None
+
+
+class TrajectoryDecoder(nn.Module):
+    """One object type: context MLP, ``M`` learnable mode embeddings, trajectory MLP.
+
+    ``x`` ``[N, 3 * hidden]`` -> ``([N, M, F, 2], [N, M] | None)``.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        d = config.decoder_hidden
+        self.num_modes, self.future_steps = config.num_modes, config.future_steps
+        self.output_scale = config.output_scale
+        self.context = mlp(3 * config.hidden, d, d, config.dropout)
+        self.mode_embedding = nn.Parameter(torch.randn(config.num_modes, d) * 0.5)
+        self.head = mlp(d, d, 2 * config.future_steps, config.dropout)
+        self.score: nn.Module | None = None
+        if config.mode_scores:
+            # no output bias: a bias shared by all modes cancels in the softmax
+            self.score = nn.Sequential(
+                nn.Linear(d, d // 2), nn.LayerNorm(d // 2), nn.ReLU(), nn.Linear(d // 2, 1, bias=False)
+            )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        z = torch.relu(self.context(x).unsqueeze(1) + self.mode_embedding)  # [N, M, d]
+        traj = self.head(z).view(x.shape[0], self.num_modes, self.future_steps, 2)
+        scores = self.score(z).squeeze(-1) if self.score is not None else None
+        return traj * self.output_scale, scores
+
+
+class SparSceneModel(nn.Module):
+    """The SparScene scene encoder with its lightweight decoders.
+
+    ``forward(batch: GraphBatch) -> ModelOutput``. Stages by ``config.variant``: ``full`` runs TiL
+    (``A2L``, agent -> lane), L2A (``L2A``, lane -> agent) and A2A (``A2A``); ``AL+G12`` drops A2A;
+    ``AL+G2`` keeps only L2A. A dropped stage passes its input feature on to the decoder.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        h = config.hidden
+
+        def stack(n: int) -> nn.ModuleList:
+            return nn.ModuleList(
+                GatedGraphAttention(h, config.heads, config.ffn_mult, config.dropout)
+                for _ in range(n)
+            )
+
+        self.agent_encoder = AgentEncoder(config)
+        self.lane_encoder = LaneEncoder(config)
+        self.edge_encoder = EdgeEncoder(config)
+        self.til = stack(config.til_layers if config.use_til else 0)
+        self.l2a = stack(config.l2a_layers if config.use_l2a else 0)
+        self.a2a = stack(config.a2a_layers if config.use_a2a else 0)
+        self.decoders = nn.ModuleDict({name: TrajectoryDecoder(config) for name in DECODER_NAMES})
+        self.register_buffer(
+            "decoder_of_type", torch.tensor(DECODER_OF_TYPE, dtype=torch.int64), persistent=False
+        )
+
+    def _edges(self, batch: GraphBatch, name: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        es = batch.edges[name]
+        return es.edge_index, es.ptr, self.edge_encoder(es.attr, RELATION_IDS[name], es.kind)
+
+    def encode(self, batch: GraphBatch) -> torch.Tensor:
+        """Decoder input ``[Na, 3 * hidden]``: agent feature after encoder, after L2A, after A2A."""
+        h_agent = self.agent_encoder(batch.agent_history, batch.agent_static, batch.agent_type)
+        h_lane = self.lane_encoder(
+            batch.lane_points,
+            batch.lane_type,
+            batch.lane_signal,
+            batch.lane_speed_limit,
+            batch.lane_stop_sign,
+            batch.lane_interpolating,
+        )
+        if len(self.til):
+            ei, ptr, emb = self._edges(batch, "A2L")
+            for layer in self.til:
+                h_lane = layer(h_agent, h_lane, ei, ptr, emb)
+        h_l2a = h_agent
+        if len(self.l2a):
+            ei, ptr, emb = self._edges(batch, "L2A")
+            for layer in self.l2a:
+                h_l2a = layer(h_lane, h_l2a, ei, ptr, emb)
+        h_a2a = h_l2a
+        if len(self.a2a):
+            ei, ptr, emb = self._edges(batch, "A2A")
+            for layer in self.a2a:
+                h_a2a = layer(h_a2a, h_a2a, ei, ptr, emb)
+        return torch.cat([h_agent, h_l2a, h_a2a], dim=-1)
+
+    def decode(self, features: torch.Tensor, agent_type: torch.Tensor) -> ModelOutput:
+        """Route every agent to its type's decoder (masking by index, no per-agent loop)."""
+        n, cfg = features.shape[0], self.config
+        route = self.decoder_of_type[agent_type.clamp(0, len(DECODER_OF_TYPE) - 1)]
+        traj = features.new_zeros(n, cfg.num_modes, cfg.future_steps, 2)
+        scores = features.new_zeros(n, cfg.num_modes) if cfg.mode_scores else None
+        for d, name in enumerate(DECODER_NAMES):
+            idx = torch.nonzero(route == d).squeeze(1)
+            t, s = self.decoders[name](features.index_select(0, idx))
+            traj = traj.index_copy(0, idx, t.to(traj.dtype))
+            if scores is not None and s is not None:
+                scores = scores.index_copy(0, idx, s.to(scores.dtype))
+        return ModelOutput(trajectories=traj, scores=scores)
+
+    def forward(self, batch: GraphBatch) -> ModelOutput:
+        return self.decode(self.encode(batch), batch.agent_type)
+
+
+def count_parameters(model: nn.Module) -> dict[str, int]:
+    """Trainable parameters per top-level child module, plus ``"total"``."""
+    counts = {
+        name: sum(p.numel() for p in child.parameters() if p.requires_grad)
+        for name, child in model.named_children()
+    }
+    counts = {k: v for k, v in counts.items() if v}
+    counts["total"] = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return counts

@@ -1,0 +1,450 @@
+"""The demo's report folder: metrics table (Markdown + JSON), training curve and prediction pictures.
+
+Everything here takes plain results (``sparmodel.metrics.MotionMetrics``, loss histories as
+arrays, :class:`sparmodel.predictions.Predictions` in global coordinates and the
+:class:`womd_io.scenario.Scenario` they belong to), so the same code serves ``sparmodel demo``,
+``tools/ablation_study.py`` and users' own runs. Pictures use matplotlib's ``Agg`` backend (no
+display needed); every file is written under a temporary name and then renamed.
+
+Files written by :func:`write_report` (names are stable, the demo's test checks them):
+
+======================== =====================================================================
+``metrics.md``           headline (held-out minFDE@8s against constant velocity) and tables
+``metrics.json``         the same numbers, machine-readable (NaN written as ``null``)
+``training_curve.png``   training loss per step (and validation minFDE@8s when recorded)
+``scene_<k>_<id>.png``   map, history, the 6 predicted modes, ground truth, constant velocity
+======================== =====================================================================
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+from womd_io.scenario import MapFeatureKind, ObjectType
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from womd_io.scenario import Scenario
+
+    from sparmodel.metrics import MotionMetrics
+    from sparmodel.predictions import Predictions
+
+F64 = npt.NDArray[np.float64]
+
+#: the demo's accuracy target: model minFDE@8s at least this fraction below constant velocity
+TARGET_IMPROVEMENT = 0.15
+HORIZONS_S = (3, 5, 8)
+MODE_COLORS = ("#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#a65628")
+TYPE_COLORS = {
+    int(ObjectType.VEHICLE): "#1f77b4",
+    int(ObjectType.PEDESTRIAN): "#d62728",
+    int(ObjectType.CYCLIST): "#2ca02c",
+}
+
+
+# --------------------------------------------------------------------------- atomic files
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
+    """Save ``fig`` as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _new_figure(width: float, height: float) -> tuple[Figure, Axes]:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(width, height))
+    return fig, ax
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+@dataclass(frozen=True)
+class Headline:
+    """Held-out minFDE@8s (m, averaged over object types as the leaderboard does) of the model
+    and of constant velocity; ``improvement`` = ``1 - model / cv`` (0.15 = 15 % below CV)."""
+
+    model_min_fde_8s: float
+    cv_min_fde_8s: float
+    improvement: float
+    target: float
+    reached: bool
+    num_objects: int
+
+    def sentence(self) -> str:
+        verdict = "reaches" if self.reached else "does NOT reach"
+        return (
+            f"Held-out minFDE@8s: model {self.model_min_fde_8s:.3f} m vs constant velocity "
+            f"{self.cv_min_fde_8s:.3f} m ({100 * self.improvement:+.1f} % below CV; "
+            f"{verdict} the {100 * self.target:.0f} % target) over {self.num_objects} objects."
+        )
+
+
+def headline(
+    model: MotionMetrics, cv: MotionMetrics, target: float = TARGET_IMPROVEMENT
+) -> Headline:
+    """Compare the 8 s ``ALL`` rows (mean over vehicle, pedestrian, cyclist) of two results."""
+    m = model.get("ALL", 8)
+    c = cv.get("ALL", 8)
+    if not (math.isfinite(m.min_fde) and math.isfinite(c.min_fde)) or c.min_fde <= 0:
+        raise ValueError(
+            f"no 8 s measurement to compare (model {m.min_fde}, constant velocity {c.min_fde})"
+        )
+    imp = 1.0 - m.min_fde / c.min_fde
+    return Headline(
+        model_min_fde_8s=float(m.min_fde),
+        cv_min_fde_8s=float(c.min_fde),
+        improvement=float(imp),
+        target=float(target),
+        reached=bool(imp >= target),
+        num_objects=int(m.num_objects),
+    )
+
+
+def _fmt(v: float | None, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def metrics_markdown(
+    results: Mapping[str, MotionMetrics],
+    head: Headline | None = None,
+    info: Mapping[str, Any] | None = None,
+    title: str = "SparScene demo report",
+) -> str:
+    """A Markdown page: headline, per-horizon table of every result, per-type 8 s table, info."""
+    lines = [f"# {title}", ""]
+    if head is not None:
+        lines += [f"**{head.sentence()}**", ""]
+    lines += [
+        "## Held-out metrics (WOMD official definitions, averaged over object types)",
+        "",
+        "| predictor | horizon | objects | minADE (m) | minFDE (m) | MR | OR |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, mm in results.items():
+        for r in mm.by_horizon:
+            lines.append(
+                f"| {name} | {r.horizon_s} s | {r.num_objects} | {_fmt(r.min_ade)} | "
+                f"{_fmt(r.min_fde)} | {_fmt(r.miss_rate)} | {_fmt(r.overlap_rate)} |"
+            )
+        a = mm.average
+        lines.append(
+            f"| {name} | mean 3/5/8 s | {mm.num_objects} | {_fmt(a.min_ade)} | "
+            f"{_fmt(a.min_fde)} | {_fmt(a.miss_rate)} | {_fmt(a.overlap_rate)} |"
+        )
+    lines += [
+        "",
+        "## By object type at 8 s",
+        "",
+        "| predictor | type | objects | minADE (m) | minFDE (m) | MR |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, mm in results.items():
+        for r in mm.rows:
+            if r.horizon_s == 8:
+                lines.append(
+                    f"| {name} | {r.object_type} | {r.num_objects} | {_fmt(r.min_ade)} | "
+                    f"{_fmt(r.min_fde)} | {_fmt(r.miss_rate)} |"
+                )
+    if info:
+        lines += ["", "## Run", ""]
+        for k, v in info.items():
+            lines.append(f"- **{k}**: {v}")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe copy: NaN/inf -> None, Paths -> str, tuples -> lists."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.generic):
+        return _clean(value.item())
+    return value
+
+
+def write_metrics(
+    out_dir: str | Path,
+    results: Mapping[str, MotionMetrics],
+    head: Headline | None = None,
+    info: Mapping[str, Any] | None = None,
+    title: str = "SparScene demo report",
+) -> tuple[Path, Path]:
+    """Write ``metrics.md`` and ``metrics.json`` into ``out_dir``; returns both paths."""
+    out = Path(out_dir)
+    md = atomic_write_text(out / "metrics.md", metrics_markdown(results, head, info, title))
+    payload = {
+        "headline": asdict(head) if head is not None else None,
+        "results": {name: mm.to_dict() for name, mm in results.items()},
+        "info": dict(info) if info else {},
+    }
+    js = atomic_write_text(out / "metrics.json", json.dumps(_clean(payload), indent=2) + "\n")
+    return md, js
+
+
+# --------------------------------------------------------------------------- training curve
+
+
+def _smooth(y: F64, window: int) -> F64:
+    if window <= 1 or y.size < window:
+        return y
+    kernel = np.ones(window) / window
+    head = np.cumsum(y[: window - 1]) / np.arange(1, window)
+    return np.concatenate([head, np.convolve(y, kernel, mode="valid")])
+
+
+def plot_training_curve(
+    path: str | Path,
+    steps: npt.ArrayLike,
+    loss: npt.ArrayLike,
+    val_steps: npt.ArrayLike | None = None,
+    val_min_fde: npt.ArrayLike | None = None,
+    cv_min_fde: float | None = None,
+    title: str = "training",
+) -> Path:
+    """Loss per optimiser step (raw and running mean) on the left axis; validation minFDE@8s
+    (and the constant-velocity level) on the right axis when given."""
+    s = np.asarray(steps, dtype=np.float64)
+    y = np.asarray(loss, dtype=np.float64)
+    if s.shape != y.shape or s.ndim != 1:
+        raise ValueError(f"steps and loss must be 1-D of equal length, got {s.shape}, {y.shape}")
+    fig, ax = _new_figure(7.5, 4.2)
+    if s.size:
+        ax.plot(s, y, color="#9ecae1", lw=0.8, label="loss (per step)")
+        ax.plot(s, _smooth(y, max(1, s.size // 25)), color="#08519c", lw=1.8, label="running mean")
+        if np.all(y[np.isfinite(y)] > 0):
+            ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no training steps recorded", ha="center", transform=ax.transAxes)
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("best-of-6 smooth-L1 loss")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    if val_steps is not None and val_min_fde is not None:
+        vs = np.asarray(val_steps, dtype=np.float64)
+        vf = np.asarray(val_min_fde, dtype=np.float64)
+        if vs.size:
+            ax2 = ax.twinx()
+            ax2.plot(vs, vf, "o-", color="#d94801", label="held-out minFDE@8s")
+            if cv_min_fde is not None and math.isfinite(cv_min_fde):
+                ax2.axhline(cv_min_fde, color="#7f7f7f", ls="--", label="constant velocity")
+            ax2.set_ylabel("minFDE@8s (m)")
+            h2, l2 = ax2.get_legend_handles_labels()
+            handles, labels = handles + h2, labels + l2
+    if handles:
+        ax.legend(handles, labels, loc="upper right", fontsize=8)
+    ax.set_title(title)
+    return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------- scene pictures
+
+
+def draw_map(ax: Axes, scenario: Scenario) -> None:
+    """Lanes (grey centre lines), road lines, road edges, crosswalks and stop signs, global m."""
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Polygon
+
+    lanes, lines, edges, polys = [], [], [], []
+    stops = []
+    for f in scenario.map_features:
+        xy = f.points[:, :2]
+        if f.kind == MapFeatureKind.LANE and len(xy) > 1:
+            lanes.append(xy)
+        elif f.kind == MapFeatureKind.ROAD_LINE and len(xy) > 1:
+            lines.append(xy)
+        elif f.kind == MapFeatureKind.ROAD_EDGE and len(xy) > 1:
+            edges.append(xy)
+        elif f.kind in (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP) and len(xy) > 2:
+            polys.append(Polygon(xy, closed=True))
+        elif f.kind == MapFeatureKind.STOP_SIGN and len(xy):
+            stops.append(xy[0])
+    if polys:
+        ax.add_collection(
+            PatchCollection(polys, facecolor="#fde0dd", edgecolor="#fa9fb5", lw=0.5, zorder=0)
+        )
+    if lanes:
+        ax.add_collection(LineCollection(lanes, colors="#bdbdbd", linewidths=0.6, zorder=1))
+    if lines:
+        ax.add_collection(
+            LineCollection(lines, colors="#e0c060", linewidths=0.5, linestyles="--", zorder=1)
+        )
+    if edges:
+        ax.add_collection(LineCollection(edges, colors="#404040", linewidths=0.9, zorder=1))
+    if stops:
+        st = np.asarray(stops)
+        ax.scatter(st[:, 0], st[:, 1], marker="8", s=30, color="#cb181d", zorder=2)
+
+
+def _track_rows(scenario: Scenario, object_ids: npt.ArrayLike) -> npt.NDArray[np.int64]:
+    ids = np.asarray(scenario.tracks.object_id)
+    order = np.argsort(ids, kind="stable")
+    want = np.asarray(object_ids, dtype=np.int64)
+    pos = np.searchsorted(ids[order], want)
+    pos = np.clip(pos, 0, max(len(ids) - 1, 0))
+    if len(ids) == 0 or not np.array_equal(ids[order][pos], want):
+        missing = sorted(set(want.tolist()) - set(ids.tolist()))
+        raise ValueError(f"scenario {scenario.scenario_id}: object ids {missing} not among tracks")
+    return order[pos]
+
+
+def plot_scene_predictions(
+    path: str | Path,
+    scenario: Scenario,
+    preds: Predictions,
+    baseline: Predictions | None = None,
+    title: str | None = None,
+    margin: float = 15.0,
+    max_objects: int = 8,
+) -> Path:
+    """One scene: map, every agent at the current step, and for the predicted objects the
+    history (solid), the ground-truth future (black dashed, where valid), the predicted modes
+    (one colour per mode, line width by score) and the constant-velocity baseline (grey dotted).
+
+    ``preds`` / ``baseline``: global :class:`Predictions` of this scenario's objects only.
+    The view is the bounding box of the predicted objects' history, ground truth and modes.
+    """
+    sel = [i for i, s in enumerate(preds.scenario_id) if s == scenario.scenario_id]
+    if not sel:
+        raise ValueError(f"no predictions for scenario {scenario.scenario_id}")
+    sel = sel[:max_objects]
+    p = preds.select(sel)
+    tr = scenario.tracks
+    cur = scenario.current_time_index
+    rows = _track_rows(scenario, p.object_id)
+    xy = tr.xy()
+    fig, ax = _new_figure(8.0, 8.0)
+    draw_map(ax, scenario)
+    # every agent valid now: a dot coloured by type
+    now = tr.valid[:, cur] if tr.num_steps > cur else np.zeros(tr.num_tracks, bool)
+    colors = [TYPE_COLORS.get(int(t), "#7f7f7f") for t in tr.object_type[now]]
+    ax.scatter(xy[now, cur, 0], xy[now, cur, 1], s=9, c=colors, zorder=3, alpha=0.7)
+    pts = []
+    scores = p.scores.astype(np.float64)
+    for k, r in enumerate(rows.tolist()):
+        hv = tr.valid[r, : cur + 1]
+        hist = xy[r, : cur + 1][hv]
+        col = TYPE_COLORS.get(int(tr.object_type[r]), "#7f7f7f")
+        ax.plot(hist[:, 0], hist[:, 1], color=col, lw=2.2, zorder=5)
+        if len(hist):
+            ax.scatter(hist[-1:, 0], hist[-1:, 1], s=40, color=col, edgecolor="k", zorder=6)
+            pts.append(hist)
+        if tr.num_steps > cur + 1:
+            fv = tr.valid[r, cur + 1 :]
+            fut = xy[r, cur + 1 :][fv]
+            if len(fut):
+                ax.plot(fut[:, 0], fut[:, 1], "k--", lw=1.6, zorder=7)
+                pts.append(fut)
+        sk = scores[k]
+        norm = sk / sk.max() if sk.max() > 0 else np.ones_like(sk)
+        for m in range(p.num_modes):
+            t = p.trajectories[k, m]
+            ax.plot(
+                t[:, 0], t[:, 1], color=MODE_COLORS[m % len(MODE_COLORS)],
+                lw=0.8 + 1.6 * float(norm[m]), alpha=0.85, zorder=6,
+            )  # fmt: skip
+            ax.scatter(t[-1, 0], t[-1, 1], s=10, color=MODE_COLORS[m % len(MODE_COLORS)], zorder=6)
+            pts.append(t)
+    if baseline is not None:
+        bsel = [i for i, s in enumerate(baseline.scenario_id) if s == scenario.scenario_id]
+        want = set(p.object_id.tolist())
+        for i in bsel:
+            if int(baseline.object_id[i]) in want:
+                t = baseline.trajectories[i, 0]
+                ax.plot(t[:, 0], t[:, 1], color="#525252", ls=":", lw=1.4, zorder=5)
+    allp = np.concatenate(pts) if pts else xy[now, cur]
+    lo, hi = allp.min(axis=0) - margin, allp.max(axis=0) + margin
+    span = float(max(hi - lo))
+    mid = (lo + hi) / 2
+    ax.set_xlim(mid[0] - span / 2, mid[0] + span / 2)
+    ax.set_ylim(mid[1] - span / 2, mid[1] + span / 2)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, global)")
+    ax.set_ylabel("y (m, global)")
+    from matplotlib.lines import Line2D
+
+    legend = [
+        Line2D([], [], color="#555555", lw=2.2, label="history"),
+        Line2D([], [], color="k", ls="--", lw=1.6, label="ground truth"),
+        Line2D([], [], color=MODE_COLORS[0], lw=1.6, label=f"{p.num_modes} predicted modes"),
+    ]
+    if baseline is not None:
+        legend.append(Line2D([], [], color="#525252", ls=":", lw=1.4, label="constant velocity"))
+    ax.legend(handles=legend, loc="upper right", fontsize=8)
+    ax.set_title(title or f"scenario {scenario.scenario_id}")
+    return save_figure(fig, path)
+
+
+def pick_scenes(
+    scenarios: Sequence[Scenario], preds: Predictions, count: int
+) -> list[int]:
+    """Indices of up to ``count`` scenarios that have predictions, preferring scenes whose
+    predicted objects move the most (the pictures then show something)."""
+    by = preds.by_scenario()
+    scored = []
+    for i, s in enumerate(scenarios):
+        idx = by.get(s.scenario_id)
+        if idx is None or len(idx) == 0:
+            continue
+        t = preds.trajectories[idx]
+        travel = float(np.linalg.norm(t[:, :, -1] - t[:, :, 0], axis=-1).mean())
+        scored.append((travel, i))
+    scored.sort(reverse=True)
+    return [i for _, i in scored[:count]]
+
+
+def safe_name(text: str, limit: int = 40) -> str:
+    """File-name-safe fragment of ``text`` (letters, digits, ``-`` and ``_``)."""
+    keep = "".join(c if c.isalnum() or c in "-_" else "_" for c in text)
+    return keep[:limit] or "scene"

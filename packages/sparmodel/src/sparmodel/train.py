@@ -1,0 +1,467 @@
+"""Training loop: AdamW + cosine decay, AMP on CUDA, DDP through ``torchrun``, exact resume.
+
+Hyper-parameters from the paper (Sec. IV.A "Implementation Details"): AdamW, lr 3e-4, weight
+decay 1e-4, cosine annealing to about 1e-6, 64 epochs, batch 64 scenes. Not in the paper, our
+choices: gradient clipping at a global norm of 5, the cosine applied per optimizer step, bf16
+autocast on CUDA (fp16 + GradScaler where bf16 is unsupported).
+
+Distributed: run under ``torchrun --nproc-per-node N -m sparmodel.cli train ...``; the process
+group is initialised from the environment (NCCL on CUDA, gloo on CPU). ``batch_scenes`` is per
+rank; the loss is the mean over the supervised agents of the global batch (see
+:mod:`sparmodel.loss`).
+
+Exact resume: a checkpoint is written after every epoch with model, optimizer, scheduler, RNG
+states and sampler position; the sampler's shuffle depends only on ``(seed, epoch)``, so on CPU
+two epochs straight equal one epoch + ``--resume`` + one epoch bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from sparmodel.batch import GraphBatch
+from sparmodel.checkpoint import load_checkpoint, save_checkpoint, set_rng_state, unwrap
+from sparmodel.config import ModelConfig
+from sparmodel.data import SceneBatchSampler, SceneDataset, make_loader, seed_everything
+from sparmodel.loss import per_mode_errors, supervised_mask, trajectory_loss
+from sparmodel.model import SparSceneModel, count_parameters
+
+LAST_CHECKPOINT = "last.pt"
+METRICS_FILE = "metrics.jsonl"
+
+
+class NonFiniteLossError(RuntimeError):
+    """Raised when a batch's loss is NaN or inf; the message names epoch, step and scenes."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything ``sparmodel train`` takes. ``batch_scenes`` is per rank; ``max_nodes`` bounds
+    agents + lanes per batch; ``stop_after`` ends this invocation after that many completed
+    epochs (the schedule still spans ``epochs``); ``max_steps_per_epoch`` truncates epochs
+    (smoke runs, benchmarks); ``model_overrides`` replace :class:`ModelConfig` fields."""
+
+    cache: str
+    out: str
+    val_cache: str | None = None
+    preset: str = "cpu-small"
+    variant: str | None = None
+    mode_scores: bool | None = None
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    epochs: int = 64
+    batch_scenes: int = 64
+    max_nodes: int | None = None
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    min_lr: float = 1e-6
+    grad_clip: float | None = 5.0
+    score_weight: float = 1.0
+    seed: int = 0
+    workers: int = 0
+    device: str = "auto"
+    amp: bool = True
+    resume: bool = False
+    stop_after: int | None = None
+    max_steps_per_epoch: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs <= 0:
+            raise ValueError(f"TrainConfig.epochs must be positive, got {self.epochs}")
+        if self.batch_scenes <= 0:
+            raise ValueError(f"TrainConfig.batch_scenes must be positive, got {self.batch_scenes}")
+        if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
+            raise ValueError(f"TrainConfig: need 0 <= min_lr <= lr, lr > 0 ({self.min_lr}, {self.lr})")
+
+    def model_config(self) -> ModelConfig:
+        overrides = dict(self.model_overrides)
+        if self.variant is not None:
+            overrides["variant"] = self.variant
+        if self.mode_scores is not None:
+            overrides["mode_scores"] = self.mode_scores
+        return ModelConfig.preset(self.preset, **overrides)
+
+
+@dataclass
+class StepStats:
+    """Global (all ranks) mean loss of the step, supervised count, gradient norm."""
+
+    loss: float
+    num_supervised: int
+    grad_norm: float
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module
+    config: ModelConfig
+    metrics: list[dict[str, Any]]
+    last_checkpoint: Path | None
+
+
+# -- pieces shared by the loop, the DDP test and the benchmark -------------------------------
+
+
+def cosine_factor(step: int, total_steps: int, lr: float, min_lr: float) -> float:
+    """Multiplier of the base lr: cosine from 1 down to ``min_lr / lr`` at ``total_steps``."""
+    progress = min(step / max(total_steps, 1), 1.0)
+    floor = min_lr / lr
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def make_optimizer(
+    model: nn.Module, lr: float = 3e-4, weight_decay: float = 1e-4
+) -> torch.optim.AdamW:
+    return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+
+
+def make_scheduler(
+    optimizer: torch.optim.Optimizer, total_steps: int, lr: float, min_lr: float
+) -> torch.optim.lr_scheduler.LambdaLR:
+    def factor(step: int) -> float:
+        return cosine_factor(step, total_steps, lr, min_lr)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _all_reduce_sum(values: list[float], device: torch.device) -> list[float]:
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        dist.all_reduce(t)
+    return t.tolist()
+
+
+def train_step(
+    model: nn.Module,
+    batch: GraphBatch,
+    optimizer: torch.optim.Optimizer,
+    grad_clip: float | None = 5.0,
+    autocast_dtype: torch.dtype | None = None,
+    scaler: torch.amp.GradScaler | None = None,
+    score_weight: float = 1.0,
+    where: str = "",
+) -> StepStats:
+    """Forward, loss, backward, clip, optimizer step. Raises :class:`NonFiniteLossError`
+    before touching the weights when the (global) loss is not finite."""
+    model.train()
+    optimizer.zero_grad(set_to_none=True)
+    device = batch.device
+    if autocast_dtype is not None:
+        with torch.autocast(device_type=device.type, dtype=autocast_dtype):
+            out = model(batch)
+    else:
+        out = model(batch)
+    lo = trajectory_loss(
+        out.trajectories, batch.future, batch.future_valid, batch.visible, out.scores,
+        score_weight=score_weight,
+    )
+    reg_sum, n = _all_reduce_sum([float(lo.regression_sum), float(lo.num_supervised)], device)
+    loss_value = reg_sum / max(n, 1.0)
+    if not math.isfinite(loss_value) or not torch.isfinite(lo.loss.detach()).item():
+        raise NonFiniteLossError(
+            f"non-finite loss ({loss_value}) {where}; scenes of the batch: "
+            f"{', '.join(batch.scenario_ids)}"
+        )
+    if scaler is not None:
+        scaler.scale(lo.loss).backward()
+        scaler.unscale_(optimizer)
+    else:
+        lo.loss.backward()
+    if grad_clip is not None:
+        gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip))
+    else:
+        gn = float(
+            torch.linalg.vector_norm(
+                torch.stack([p.grad.norm() for p in model.parameters() if p.grad is not None])
+            )
+        )
+    if scaler is not None:
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        if not math.isfinite(gn):
+            raise NonFiniteLossError(f"non-finite gradient norm ({gn}) {where}; scenes of the "
+                                     f"batch: {', '.join(batch.scenario_ids)}")
+        optimizer.step()
+    return StepStats(loss=loss_value, num_supervised=int(n), grad_norm=gn)
+
+
+@torch.no_grad()
+def evaluate_loss(
+    model: nn.Module, batches: Iterable[GraphBatch], device: torch.device,
+    autocast_dtype: torch.dtype | None = None,
+) -> dict[str, float]:
+    """Validation loss plus minADE / minFDE over the 6 modes (all 80 steps, valid-masked; not the
+    official WOMD metric, which lives in :mod:`sparmodel.metrics`), summed over ranks."""
+    model.eval()
+    sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # loss, ade, fde, agents, fde-agents
+    for batch in batches:
+        batch = batch.to(device, non_blocking=True)
+        if autocast_dtype is not None:
+            with torch.autocast(device_type=device.type, dtype=autocast_dtype):
+                out = model(batch)
+        else:
+            out = model(batch)
+        sup = supervised_mask(batch.visible, batch.future_valid)
+        idx = torch.nonzero(sup).squeeze(1)
+        traj = out.trajectories.index_select(0, idx).float()
+        fut, fv = batch.future.index_select(0, idx), batch.future_valid.index_select(0, idx)
+        if idx.numel() == 0:
+            continue
+        sums[0] += float(per_mode_errors(traj, fut, fv).min(-1).values.sum())
+        dist_ = torch.linalg.vector_norm(traj - fut.unsqueeze(1), dim=-1)  # [S, M, F]
+        w = fv.unsqueeze(1).float()
+        ade = (dist_ * w).sum(-1) / w.sum(-1).clamp_min(1.0)
+        sums[1] += float(ade.min(-1).values.sum())
+        last = fv[:, -1]
+        if bool(last.any()):
+            sums[2] += float(dist_[last, :, -1].min(-1).values.sum())
+            sums[4] += float(last.sum())
+        sums[3] += float(idx.numel())
+    s = _all_reduce_sum(sums, device)
+    return {
+        "val_loss": s[0] / max(s[3], 1.0),
+        "val_minADE": s[1] / max(s[3], 1.0),
+        "val_minFDE": s[2] / max(s[4], 1.0),
+        "val_agents": s[3],
+    }
+
+
+# -- the loop -------------------------------------------------------------------------------
+
+
+def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if device_pref == "auto":
+        device_pref = "cuda" if torch.cuda.is_available() else "cpu"
+    if world > 1 and not dist.is_initialized():
+        backend = "nccl" if device_pref == "cuda" else "gloo"
+        dist.init_process_group(backend=backend)
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    if device_pref == "cuda":
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
+    else:
+        device = torch.device(device_pref)
+    return rank, world, device
+
+
+def _write_metrics(path: Path, record: dict[str, Any]) -> None:
+    """Append one JSON line atomically (rewrite to a temporary file, then ``os.replace``)."""
+    old = path.read_text() if path.exists() else ""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(old + json.dumps(record, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def _tensorboard(out: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:  # noqa: BLE001 - tensorboard is optional
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+class _Progress:
+    """rich progress bar (rank 0) showing loss and scenes/s; silent when disabled."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.bar: Any = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.bar = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]:.4f}"),
+                TextColumn("{task.fields[rate]:.1f} scenes/s"),
+                TimeElapsedColumn(), TimeRemainingColumn(),
+            )
+            self.bar.start()
+
+    def task(self, description: str, total: int) -> Any:
+        if self.bar is None:
+            return None
+        return self.bar.add_task(description, total=total, loss=float("nan"), rate=0.0)
+
+    def update(self, task: Any, **fields: Any) -> None:
+        if self.bar is not None:
+            self.bar.update(task, advance=1, **fields)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def train(
+    cfg: TrainConfig,
+    train_set: SceneDataset | None = None,
+    val_set: SceneDataset | None = None,
+) -> TrainResult:
+    """Run (or resume) training; returns the model, its config, per-epoch metrics and the last
+    checkpoint path. Raises :class:`NonFiniteLossError` on a NaN/inf loss (the last good
+    checkpoint stays in ``cfg.out``). ``train_set`` / ``val_set`` replace the datasets opened
+    from ``cfg.cache`` / ``cfg.val_cache`` (in-memory graphs in tests and benchmarks)."""
+    rank, world, device = _setup_distributed(cfg.device)
+    out = Path(cfg.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+    model_cfg = cfg.model_config()
+    ckpt: dict[str, Any] | None = None
+    last_path = out / LAST_CHECKPOINT
+    if cfg.resume:
+        if not last_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint {last_path}")
+        ckpt = load_checkpoint(last_path, map_location="cpu")
+        saved = ModelConfig.from_json(ckpt["config"])
+        if saved != model_cfg:
+            raise ValueError(
+                f"--resume: model config in {last_path} differs from the requested one: "
+                f"{saved} vs {model_cfg}"
+            )
+
+    seed_everything(cfg.seed)
+    model = SparSceneModel(model_cfg).to(device)
+    if rank == 0 and ckpt is None:
+        counts = count_parameters(model)
+        print("parameters per module: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
+    if train_set is None:
+        train_set = SceneDataset(cfg.cache)
+    sizes = train_set.node_counts() if cfg.max_nodes is not None else len(train_set)
+    sampler = SceneBatchSampler(
+        sizes, cfg.batch_scenes, cfg.max_nodes, shuffle=True, seed=cfg.seed,
+        num_replicas=world, rank=rank,
+    )
+    steps_per_epoch = len(sampler.rank_batches())
+    if cfg.max_steps_per_epoch is not None:
+        steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
+    if steps_per_epoch == 0:
+        raise ValueError(f"training cache {cfg.cache} gives no batches")
+    total_steps = steps_per_epoch * cfg.epochs
+    optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    scheduler = make_scheduler(optimizer, total_steps, cfg.lr, cfg.min_lr)
+    use_amp = cfg.amp and device.type == "cuda"
+    amp_dtype: torch.dtype | None = None
+    scaler: torch.amp.GradScaler | None = None
+    if use_amp:
+        if torch.cuda.is_bf16_supported():
+            amp_dtype = torch.bfloat16
+        else:
+            amp_dtype = torch.float16
+            scaler = torch.amp.GradScaler("cuda")
+
+    start_epoch, global_step = 0, 0
+    if ckpt is not None:
+        unwrap(model).load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        sampler.load_state_dict(ckpt["sampler"])
+        start_epoch, global_step = int(ckpt["epoch"]), int(ckpt["global_step"])
+        if ckpt.get("rng") is not None:
+            set_rng_state(ckpt["rng"])
+    ddp_model: nn.Module = model
+    if world > 1:
+        ddp_model = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=False,
+        )
+
+    val_loader = None
+    if val_set is None and cfg.val_cache is not None:
+        val_set = SceneDataset(cfg.val_cache)
+    if val_set is not None:
+        val_sampler = SceneBatchSampler(
+            len(val_set), cfg.batch_scenes, shuffle=False, num_replicas=world, rank=rank,
+        )
+        val_loader = make_loader(val_set, val_sampler, cfg.workers, device.type == "cuda")
+
+    writer = _tensorboard(out) if rank == 0 else None
+    progress = _Progress(cfg.progress and rank == 0)
+    metrics: list[dict[str, Any]] = []
+    saved_path: Path | None = last_path if ckpt is not None else None
+    end_epoch = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, cfg.stop_after)
+    try:
+        for epoch in range(start_epoch, end_epoch):
+            start_batch = sampler.start_batch if epoch == start_epoch and ckpt else 0
+            sampler.set_epoch(epoch, start_batch)
+            loader = make_loader(train_set, sampler, cfg.workers, device.type == "cuda")
+            task = progress.task(f"epoch {epoch + 1}/{cfg.epochs}", steps_per_epoch)
+            t0 = time.perf_counter()
+            scenes, loss_sum, agents = 0, 0.0, 0
+            for step, batch in enumerate(loader, start=start_batch):
+                if step >= steps_per_epoch:
+                    break
+                batch = batch.to(device, non_blocking=True)
+                stats = train_step(
+                    ddp_model, batch, optimizer, cfg.grad_clip, amp_dtype, scaler,
+                    cfg.score_weight,
+                    where=f"at epoch {epoch + 1}/{cfg.epochs} step {step} (rank {rank}; last good checkpoint: "
+                    f"{saved_path if saved_path else 'none'})",
+                )
+                scheduler.step()
+                global_step += 1
+                scenes += batch.num_scenes * world
+                loss_sum += stats.loss * stats.num_supervised
+                agents += stats.num_supervised
+                rate = scenes / max(time.perf_counter() - t0, 1e-9)
+                progress.update(task, loss=stats.loss, rate=rate)
+            elapsed = time.perf_counter() - t0
+            record: dict[str, Any] = {
+                "epoch": epoch + 1,
+                "global_step": global_step,
+                "train_loss": loss_sum / max(agents, 1),
+                "lr": optimizer.param_groups[0]["lr"],
+                "scenes_per_s": scenes / max(elapsed, 1e-9),
+                "epoch_time_s": elapsed,
+            }
+            if val_loader is not None:
+                record.update(evaluate_loss(ddp_model, val_loader, device, amp_dtype))
+            metrics.append(record)
+            sampler.set_epoch(epoch + 1, 0)
+            if rank == 0:
+                _write_metrics(out / METRICS_FILE, record)
+                if writer is not None:
+                    for k, v in record.items():
+                        if k != "epoch":
+                            writer.add_scalar(k, v, epoch + 1)
+                path = save_checkpoint(
+                    out / f"checkpoint_epoch{epoch + 1:03d}.pt", model, model_cfg, optimizer,
+                    scheduler, epoch + 1, global_step, sampler.state_dict(),
+                    dataclasses.asdict(cfg), record,
+                )
+                os.replace(_copy(path, out / f".{LAST_CHECKPOINT}.tmp"), last_path)
+                saved_path = last_path
+            if world > 1:
+                dist.barrier()
+    finally:
+        progress.close()
+        if writer is not None:
+            writer.close()
+    return TrainResult(model=model, config=model_cfg, metrics=metrics, last_checkpoint=saved_path)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copyfile(src, dst)
+    return dst

@@ -1,0 +1,196 @@
+"""``womd-io`` command line: convert, info, synth."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from womd_io.scenario import MapFeatureKind, ObjectType
+
+app = typer.Typer(
+    name="womd-io",
+    help="Waymo Open Motion Dataset Scenario TFRecords to typed Parquet, without TensorFlow.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+
+@app.command(
+    epilog=(
+        "Example: womd-io convert data/womd/training.tfrecord-0000* --out parquet/train "
+        "--workers 2 --on-error skip"
+    )
+)
+def convert(
+    src: list[Path] = typer.Argument(..., help="TFRecord shards (plain or gzip) of WOMD Scenario protos."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; reruns resume)."),
+    workers: int = typer.Option(1, "--workers", "-w", min=1, help="Shards converted in parallel (processes)."),
+    on_error: str = typer.Option(
+        "fail", "--on-error", help="fail: stop at the first bad record; skip: skip it and list it in the manifest."
+    ),
+    batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios per Parquet row group."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Convert TFRecord shards to Parquet tables (scenarios, tracks, map_features, signal_states).
+
+    Exit code 0: everything converted; 1: a shard failed; 2: finished with skipped records.
+    """
+    from womd_io.convert import convert as run_convert
+
+    if on_error not in ("fail", "skip"):
+        raise typer.BadParameter("must be 'fail' or 'skip'", param_hint="--on-error")
+    report = run_convert(src, out, workers=workers, on_error=on_error, batch_size=batch_size, progress=progress)  # type: ignore[arg-type]
+    done = [s for s in report.shards if s.status == "done"]
+    cached = [s for s in report.shards if s.status == "cached"]
+    failed = [s for s in report.shards if s.status == "failed"]
+    skipped = sum(len(s.skipped) for s in report.shards)
+    todo = len(src) - len(report.shards)
+    for s in failed:
+        typer.echo(f"error: {s.error}", err=True)
+    for s in report.shards:
+        for k in s.skipped:
+            typer.echo(f"skipped: {k['error']}", err=True)
+    secs = sum(s.seconds for s in done)
+    scenes = sum(s.num_scenarios for s in done)
+    rate = f", {scenes / secs:.1f} scenes/s per worker" if secs > 0 else ""
+    typer.echo(
+        f"{report.out_dir}: {len(done)} shards converted ({scenes} scenarios{rate}), "
+        f"{len(cached)} already done, {len(failed)} failed, {todo} not started, {skipped} records skipped"
+    )
+    raise typer.Exit(report.exit_code)
+
+
+def _parquet_info(path: Path) -> dict[str, Any]:
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from womd_io.reader import dataset_shards
+
+    shards = dataset_shards(path)
+    info: dict[str, Any] = {
+        "path": str(path),
+        "format": "parquet",
+        "shards": len(shards),
+        "scenarios": 0,
+        "tracks": 0,
+        "tracks_by_type": Counter(),
+        "map_features": 0,
+        "map_features_by_kind": Counter(),
+        "signal_states": 0,
+        "steps": Counter(),
+        "bytes": 0,
+    }
+    for files in shards:
+        info["bytes"] += sum(os.path.getsize(f) for f in files.values())
+        sc = pq.read_table(files["scenarios"], columns=["num_steps", "num_tracks", "num_signal_states"])
+        info["scenarios"] += sc.num_rows
+        info["tracks"] += int(pc.sum(sc["num_tracks"]).as_py() or 0)
+        info["signal_states"] += int(pc.sum(sc["num_signal_states"]).as_py() or 0)
+        info["steps"].update(sc["num_steps"].to_pylist())
+        tr = pq.read_table(files["tracks"], columns=["step", "object_type"])
+        first = tr.filter(pc.equal(tr["step"], 0))
+        info["tracks_by_type"].update(first["object_type"].to_pylist())
+        mf = pq.read_table(files["map_features"], columns=["kind"])
+        info["map_features"] += mf.num_rows
+        info["map_features_by_kind"].update(mf["kind"].to_pylist())
+    return info
+
+
+def _tfrecord_info(path: Path) -> dict[str, Any]:
+    from womd_io.reader import read_tfrecord_scenarios
+
+    info: dict[str, Any] = {
+        "path": str(path),
+        "format": "tfrecord",
+        "shards": 1,
+        "scenarios": 0,
+        "tracks": 0,
+        "tracks_by_type": Counter(),
+        "map_features": 0,
+        "map_features_by_kind": Counter(),
+        "signal_states": 0,
+        "steps": Counter(),
+        "bytes": path.stat().st_size,
+    }
+    for scn in read_tfrecord_scenarios(path):
+        info["scenarios"] += 1
+        info["tracks"] += scn.tracks.num_tracks
+        info["tracks_by_type"].update(scn.tracks.object_type.tolist())
+        info["map_features"] += len(scn.map_features)
+        info["map_features_by_kind"].update(int(f.kind) for f in scn.map_features)
+        info["signal_states"] += len(scn.signal_states)
+        info["steps"][scn.num_steps] += 1
+    return info
+
+
+def _named(counter: Counter[int], enum: type) -> dict[str, int]:
+    out = {}
+    for code, n in sorted(counter.items()):
+        try:
+            name = enum(code).name.lower()
+        except ValueError:
+            name = f"code_{code}"
+        out[name] = n
+    return out
+
+
+@app.command(epilog="Example: womd-io info parquet/train   (or a .tfrecord file, or one .parquet file)")
+def info(
+    path: Path = typer.Argument(..., help="A converted Parquet folder or file, or a TFRecord file."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
+) -> None:
+    """Counts: scenarios, tracks by type, map features by kind, signal states, steps, bytes."""
+    from womd_io.tfrecord import RecordError
+
+    try:
+        if path.is_dir() or path.suffix == ".parquet":
+            data = _parquet_info(path)
+        elif path.is_file():
+            data = _tfrecord_info(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such file or folder")
+    except (RecordError, ValueError, FileNotFoundError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    data["tracks_by_type"] = _named(data["tracks_by_type"], ObjectType)
+    data["map_features_by_kind"] = _named(data["map_features_by_kind"], MapFeatureKind)
+    data["steps"] = {str(k): v for k, v in sorted(data["steps"].items())}
+    if as_json:
+        typer.echo(json.dumps(data, indent=1))
+        return
+    typer.echo(f"{data['path']} ({data['format']}, {data['shards']} shard(s), {data['bytes']:,} bytes)")
+    typer.echo(f"scenarios:      {data['scenarios']}  (steps per scenario: {data['steps']})")
+    by_type = ", ".join(f"{k} {v}" for k, v in data["tracks_by_type"].items())
+    typer.echo(f"tracks:         {data['tracks']}  ({by_type})")
+    by_kind = ", ".join(f"{k} {v}" for k, v in data["map_features_by_kind"].items())
+    typer.echo(f"map features:   {data['map_features']}  ({by_kind})")
+    typer.echo(f"signal states:  {data['signal_states']}")
+
+
+@app.command(epilog="Example: womd-io synth --out data/synth --scenes 200 --shards 4 --seed 0")
+def synth(
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder for the TFRecord shards."),
+    scenes: int = typer.Option(..., "--scenes", "-n", min=1, help="Number of scenes."),
+    shards: int = typer.Option(1, "--shards", "-k", min=1, help="Number of TFRecord shards."),
+    seed: int = typer.Option(0, "--seed", "-s", help="Random seed (same seed, same bytes)."),
+) -> None:
+    """Write synthetic WOMD-schema scenes as Scenario TFRecord shards (deterministic per seed)."""
+    from womd_io.synthetic import write_synthetic_shards
+
+    paths = write_synthetic_shards(out, num_scenes=scenes, num_shards=shards, seed=seed)
+    for p in paths:
+        typer.echo(str(p))
+    typer.echo(f"{scenes} scenes in {len(paths)} shard(s) under {out}")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,958 @@
+"""Conversion between the WOMD ``Scenario`` proto and :class:`womd_io.scenario.Scenario`.
+
+Three entry points:
+
+* :func:`scenario_from_proto` - the generic (reference) path: a parsed
+  ``womd_io.proto.scenario_pb2.Scenario`` read field by field through the protobuf API.
+* :func:`scenario_to_proto` - the inverse. The rebuilt message equals the original
+  (``==``) except for the lidar (12) and camera-token (13) fields, which are not kept.
+  Presence follows the WOMD files: every scalar of a map feature, neighbour, boundary,
+  signal state, track and required prediction is written even when zero (WOMD writes
+  them so), ``LaneCenter.interpolating`` only when true, and ``ObjectState`` fields exactly
+  as recorded in :attr:`Tracks.present` (or :func:`default_presence` when absent).
+* :func:`decode_scenario` - the fast path from serialized bytes. It walks the wire format
+  itself and decodes the ~7,500 ``ObjectState`` and ~20,000 ``MapPoint`` sub-messages of a
+  scene with vectorized numpy gathers instead of per-field Python access. Anything outside
+  its layout assumptions (multi-byte tags or lengths in those sub-messages, unexpected field
+  numbers or wire types, duplicated one-of members, ...) makes it fall back to
+  ``Scenario.FromString`` + :func:`scenario_from_proto`, so both give identical results
+  (tests check this field by field).
+
+Field numbers are those of ``womd_io/proto/scenario.proto`` and ``map.proto`` (the public
+WOMD wire format, ``waymo_open_dataset/protos/{scenario,map}.proto``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from google.protobuf.message import DecodeError as _PbDecodeError
+
+from womd_io.columns import MapColumns, _Builder, offsets_of
+from womd_io.proto import map_pb2, scenario_pb2
+from womd_io.scenario import (
+    BoundarySegment,
+    LaneNeighbor,
+    MapFeature,
+    MapFeatureKind,
+    Scenario,
+    SignalStates,
+    Tracks,
+)
+
+__all__ = [
+    "DecodeError",
+    "STATE_FIELDS",
+    "FULL_PRESENCE",
+    "SHORT_INVALID_PRESENCE",
+    "default_presence",
+    "scenario_from_proto",
+    "scenario_to_proto",
+    "decode_scenario",
+    "decode_scenario_generic",
+    "decode_scenario_columns",
+    "encode_scenario",
+]
+
+
+class DecodeError(ValueError):
+    """The payload is not a decodable WOMD ``Scenario`` message."""
+
+
+# ObjectState field name -> field number (scenario.proto).
+STATE_FIELDS: dict[str, int] = {
+    "center_x": 2,
+    "center_y": 3,
+    "center_z": 4,
+    "length": 5,
+    "width": 6,
+    "height": 7,
+    "heading": 8,
+    "velocity_x": 9,
+    "velocity_y": 10,
+    "valid": 11,
+}
+_F64_STATE = ("center_x", "center_y", "center_z")
+_F32_STATE = ("length", "width", "height", "heading", "velocity_x", "velocity_y")
+FULL_PRESENCE = sum(1 << f for f in STATE_FIELDS.values())
+# WOMD writes most invalid states as just (center_z, valid=False).
+SHORT_INVALID_PRESENCE = (1 << STATE_FIELDS["center_z"]) | (1 << STATE_FIELDS["valid"])
+
+# MapFeature one-of field number -> (kind, name of the sub-message field, points field name).
+_KIND_FIELD: dict[MapFeatureKind, tuple[str, str]] = {
+    MapFeatureKind.LANE: ("lane", "polyline"),
+    MapFeatureKind.ROAD_LINE: ("road_line", "polyline"),
+    MapFeatureKind.ROAD_EDGE: ("road_edge", "polyline"),
+    MapFeatureKind.STOP_SIGN: ("stop_sign", "position"),
+    MapFeatureKind.CROSSWALK: ("crosswalk", "polygon"),
+    MapFeatureKind.SPEED_BUMP: ("speed_bump", "polygon"),
+    MapFeatureKind.DRIVEWAY: ("driveway", "polygon"),
+}
+_NAME_KIND = {name: kind for kind, (name, _) in _KIND_FIELD.items()}
+# field number of the repeated points field inside each kind's sub-message
+_POINTS_FIELD = {
+    MapFeatureKind.LANE: 8,
+    MapFeatureKind.ROAD_LINE: 2,
+    MapFeatureKind.ROAD_EDGE: 2,
+    MapFeatureKind.STOP_SIGN: 2,
+    MapFeatureKind.CROSSWALK: 1,
+    MapFeatureKind.SPEED_BUMP: 1,
+    MapFeatureKind.DRIVEWAY: 1,
+}
+_SUB_CLASS = {
+    MapFeatureKind.LANE: map_pb2.LaneCenter,
+    MapFeatureKind.ROAD_LINE: map_pb2.RoadLine,
+    MapFeatureKind.ROAD_EDGE: map_pb2.RoadEdge,
+    MapFeatureKind.STOP_SIGN: map_pb2.StopSign,
+    MapFeatureKind.CROSSWALK: map_pb2.Crosswalk,
+    MapFeatureKind.SPEED_BUMP: map_pb2.SpeedBump,
+    MapFeatureKind.DRIVEWAY: map_pb2.Driveway,
+}
+
+
+# --------------------------------------------------------------------------------------
+# generic path
+# --------------------------------------------------------------------------------------
+
+
+def default_presence(valid: np.ndarray, *fields: np.ndarray) -> np.ndarray:
+    """Canonical WOMD presence bitmask for ObjectStates, ``[N, T]`` uint16.
+
+    Valid states carry every field; an invalid state whose fields other than ``center_z``
+    are all zero carries (``center_z``, ``valid``); other invalid states carry every field.
+    ``fields`` are the other nine state arrays, ``[N, T]`` each, in :data:`STATE_FIELDS` order
+    without ``valid`` (``center_z`` third, which is ignored in the test).
+    """
+    others = [f for i, f in enumerate(fields) if i != 2]
+    all_zero = np.ones(valid.shape, bool)
+    for f in others:
+        all_zero &= f == 0
+    out = np.full(valid.shape, FULL_PRESENCE, np.uint16)
+    out[~valid & all_zero] = SHORT_INVALID_PRESENCE
+    return out
+
+
+def _tracks_presence(tr: Tracks) -> np.ndarray:
+    if tr.present is not None:
+        return tr.present
+    return default_presence(
+        tr.valid, *(getattr(tr, n) for n in STATE_FIELDS if n != "valid")
+    )
+
+
+def _boundary_from_proto(b: map_pb2.BoundarySegment) -> BoundarySegment:
+    return BoundarySegment(
+        lane_start_index=b.lane_start_index,
+        lane_end_index=b.lane_end_index,
+        boundary_feature_id=b.boundary_feature_id,
+        boundary_type=b.boundary_type,
+    )
+
+
+def _neighbor_from_proto(n: map_pb2.LaneNeighbor) -> LaneNeighbor:
+    return LaneNeighbor(
+        feature_id=n.feature_id,
+        self_start_index=n.self_start_index,
+        self_end_index=n.self_end_index,
+        neighbor_start_index=n.neighbor_start_index,
+        neighbor_end_index=n.neighbor_end_index,
+        boundaries=tuple(_boundary_from_proto(b) for b in n.boundaries),
+    )
+
+
+def _points_array(points: object) -> np.ndarray:
+    pts = [(p.x, p.y, p.z) for p in points]  # type: ignore[attr-defined]
+    return np.array(pts, np.float64).reshape(len(pts), 3)
+
+
+def _feature_from_sub(fid: int, kind: MapFeatureKind, sub: object, points: np.ndarray) -> MapFeature:
+    """A MapFeature from its kind's sub-message (points given separately)."""
+    if kind == MapFeatureKind.LANE:
+        lane: map_pb2.LaneCenter = sub  # type: ignore[assignment]
+        return MapFeature(
+            id=fid,
+            kind=kind,
+            points=points,
+            lane_type=lane.type,
+            speed_limit_mph=lane.speed_limit_mph,
+            interpolating=lane.interpolating,
+            entry_lanes=tuple(lane.entry_lanes),
+            exit_lanes=tuple(lane.exit_lanes),
+            left_neighbors=tuple(_neighbor_from_proto(n) for n in lane.left_neighbors),
+            right_neighbors=tuple(_neighbor_from_proto(n) for n in lane.right_neighbors),
+            left_boundaries=tuple(_boundary_from_proto(b) for b in lane.left_boundaries),
+            right_boundaries=tuple(_boundary_from_proto(b) for b in lane.right_boundaries),
+        )
+    if kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
+        return MapFeature(id=fid, kind=kind, points=points, line_type=sub.type)  # type: ignore[attr-defined]
+    if kind == MapFeatureKind.STOP_SIGN:
+        return MapFeature(
+            id=fid, kind=kind, points=points, controlled_lanes=tuple(sub.lane)  # type: ignore[attr-defined]
+        )
+    return MapFeature(id=fid, kind=kind, points=points)
+
+
+def _map_feature_from_proto(f: map_pb2.MapFeature) -> MapFeature:
+    which = f.WhichOneof("feature_data")
+    if which is None:
+        raise DecodeError(f"map feature {f.id}: no feature_data set")
+    kind = _NAME_KIND[which]
+    sub = getattr(f, which)
+    if kind == MapFeatureKind.STOP_SIGN:
+        pts = (
+            np.array([[sub.position.x, sub.position.y, sub.position.z]], np.float64)
+            if sub.HasField("position")
+            else np.zeros((0, 3), np.float64)
+        )
+    else:
+        pts = _points_array(getattr(sub, _KIND_FIELD[kind][1]))
+    return _feature_from_sub(f.id, kind, sub, pts)
+
+
+def scenario_from_proto(msg: scenario_pb2.Scenario) -> Scenario:
+    """Generic conversion of a parsed ``Scenario`` message (lidar/camera fields ignored)."""
+    sid = msg.scenario_id
+    ts = np.array(msg.timestamps_seconds, np.float64)
+    n = len(msg.tracks)
+    t = len(ts)
+    for i, tr in enumerate(msg.tracks):
+        if len(tr.states) != t:
+            raise DecodeError(
+                f"scenario {sid}: track {i} (id {tr.id}) has {len(tr.states)} states "
+                f"but the scenario has {t} timestamps"
+            )
+    f64 = {k: np.zeros((n, t), np.float64) for k in _F64_STATE}
+    f32 = {k: np.zeros((n, t), np.float32) for k in _F32_STATE}
+    valid = np.zeros((n, t), bool)
+    present = np.zeros((n, t), np.uint16)
+    num = {fd.name: fd.number for fd in scenario_pb2.ObjectState.DESCRIPTOR.fields}
+    for i, tr in enumerate(msg.tracks):
+        for j, s in enumerate(tr.states):
+            mask = 0
+            for fd, value in s.ListFields():
+                mask |= 1 << num[fd.name]
+                name = fd.name
+                if name in f64:
+                    f64[name][i, j] = value
+                elif name in f32:
+                    f32[name][i, j] = value
+                else:
+                    valid[i, j] = value
+            present[i, j] = mask
+    tracks = Tracks(
+        object_id=np.array([tr.id for tr in msg.tracks], np.int64),
+        object_type=np.array([tr.object_type for tr in msg.tracks], np.int8),
+        **f64,
+        **f32,
+        valid=valid,
+        present=present,
+    )
+    steps, lanes, states, stops = [], [], [], []
+    for step, dms in enumerate(msg.dynamic_map_states):
+        for ls in dms.lane_states:
+            steps.append(step)
+            lanes.append(ls.lane)
+            states.append(ls.state)
+            stops.append((ls.stop_point.x, ls.stop_point.y, ls.stop_point.z))
+    signals = SignalStates(
+        step=np.array(steps, np.int32),
+        lane_id=np.array(lanes, np.int64),
+        state=np.array(states, np.int8),
+        stop_point=np.array(stops, np.float64).reshape(len(stops), 3),
+    )
+    return Scenario(
+        scenario_id=sid,
+        timestamps_seconds=ts,
+        current_time_index=msg.current_time_index,
+        sdc_track_index=msg.sdc_track_index,
+        tracks=tracks,
+        map_features=tuple(_map_feature_from_proto(f) for f in msg.map_features),
+        signal_states=signals,
+        num_dynamic_map_states=len(msg.dynamic_map_states),
+        tracks_to_predict=np.array([r.track_index for r in msg.tracks_to_predict], np.int32),
+        tracks_to_predict_difficulty=np.array(
+            [r.difficulty for r in msg.tracks_to_predict], np.int8
+        ),
+        objects_of_interest=np.array(list(msg.objects_of_interest), np.int32),
+    )
+
+
+def decode_scenario_generic(payload: bytes) -> Scenario:
+    """``Scenario.FromString`` + :func:`scenario_from_proto` (the reference for the fast path)."""
+    try:
+        msg = scenario_pb2.Scenario.FromString(payload)
+    except _PbDecodeError as exc:
+        raise DecodeError(f"undecodable Scenario proto ({len(payload)} bytes): {exc}") from None
+    return scenario_from_proto(msg)
+
+
+# --------------------------------------------------------------------------------------
+# proto building
+# --------------------------------------------------------------------------------------
+
+
+def _set_boundary(dst: map_pb2.BoundarySegment, b: BoundarySegment) -> None:
+    dst.lane_start_index = b.lane_start_index
+    dst.lane_end_index = b.lane_end_index
+    dst.boundary_feature_id = b.boundary_feature_id
+    dst.boundary_type = b.boundary_type  # type: ignore[assignment]
+
+
+def _set_points(dst: object, pts: np.ndarray) -> None:
+    for x, y, z in pts.tolist():
+        dst.add(x=x, y=y, z=z)  # type: ignore[attr-defined]
+
+
+def _fill_map_feature(dst: map_pb2.MapFeature, f: MapFeature) -> None:
+    dst.id = f.id
+    name, _ = _KIND_FIELD[f.kind]
+    sub = getattr(dst, name)
+    sub.SetInParent()
+    if f.kind == MapFeatureKind.LANE:
+        sub.speed_limit_mph = f.speed_limit_mph
+        sub.type = f.lane_type
+        if f.interpolating:
+            sub.interpolating = True
+        _set_points(sub.polyline, f.points)
+        sub.entry_lanes.extend(f.entry_lanes)
+        sub.exit_lanes.extend(f.exit_lanes)
+        for src, tgt in ((f.left_neighbors, sub.left_neighbors), (f.right_neighbors, sub.right_neighbors)):
+            for nb in src:
+                d = tgt.add()
+                d.feature_id = nb.feature_id
+                d.self_start_index = nb.self_start_index
+                d.self_end_index = nb.self_end_index
+                d.neighbor_start_index = nb.neighbor_start_index
+                d.neighbor_end_index = nb.neighbor_end_index
+                for b in nb.boundaries:
+                    _set_boundary(d.boundaries.add(), b)
+        for bsrc, btgt in ((f.left_boundaries, sub.left_boundaries), (f.right_boundaries, sub.right_boundaries)):
+            for b in bsrc:
+                _set_boundary(btgt.add(), b)
+    elif f.kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
+        sub.type = f.line_type
+        _set_points(sub.polyline, f.points)
+    elif f.kind == MapFeatureKind.STOP_SIGN:
+        sub.lane.extend(f.controlled_lanes)
+        if f.points.shape[0] > 1:
+            raise ValueError(f"stop sign {f.id}: points must have at most one row")
+        if f.points.shape[0] == 1:
+            x, y, z = f.points[0].tolist()
+            sub.position.x, sub.position.y, sub.position.z = x, y, z
+    else:
+        _set_points(sub.polygon, f.points)
+
+
+def scenario_to_proto(scn: Scenario) -> scenario_pb2.Scenario:
+    """Rebuild the ``Scenario`` message (everything but lidar 12 / camera 13)."""
+    msg = scenario_pb2.Scenario()
+    msg.scenario_id = scn.scenario_id
+    msg.timestamps_seconds.extend(scn.timestamps_seconds.tolist())
+    msg.current_time_index = scn.current_time_index
+    msg.sdc_track_index = scn.sdc_track_index
+    tr = scn.tracks
+    present = _tracks_presence(tr)
+    cols = {name: getattr(tr, name).tolist() for name in STATE_FIELDS}
+    pres = present.tolist()
+    bits = [(name, 1 << num) for name, num in STATE_FIELDS.items()]
+    for i in range(tr.num_tracks):
+        t = msg.tracks.add()
+        t.id = int(tr.object_id[i])
+        t.object_type = int(tr.object_type[i])  # type: ignore[assignment]
+        for j in range(tr.num_steps):
+            mask = pres[i][j]
+            kwargs = {name: cols[name][i][j] for name, bit in bits if mask & bit}
+            t.states.add(**kwargs)
+    ss = scn.signal_states
+    for _ in range(scn.num_dynamic_map_states):
+        msg.dynamic_map_states.add()
+    for step, lane, state, (x, y, z) in zip(
+        ss.step.tolist(), ss.lane_id.tolist(), ss.state.tolist(), ss.stop_point.tolist(), strict=True
+    ):
+        ls = msg.dynamic_map_states[step].lane_states.add()
+        ls.lane = lane
+        ls.state = state  # type: ignore[assignment]
+        ls.stop_point.x, ls.stop_point.y, ls.stop_point.z = x, y, z
+    for f in scn.map_features:
+        _fill_map_feature(msg.map_features.add(), f)
+    msg.objects_of_interest.extend(scn.objects_of_interest.tolist())
+    for k, d in zip(scn.tracks_to_predict.tolist(), scn.tracks_to_predict_difficulty.tolist(), strict=True):
+        msg.tracks_to_predict.add(track_index=k, difficulty=d)  # type: ignore[arg-type]
+    return msg
+
+
+
+# --------------------------------------------------------------------------------------
+# wire-format helpers (https://protobuf.dev/programming-guides/encoding/)
+# --------------------------------------------------------------------------------------
+
+
+class _Fallback(Exception):
+    """The fast path met something outside its assumptions; use the generic path."""
+
+
+_WT_VARINT, _WT_I64, _WT_LEN, _WT_I32 = 0, 1, 2, 5
+
+
+def _read_varint(b: bytes, p: int) -> tuple[int, int]:
+    """Decode a varint at ``p``; returns (value, next position)."""
+    c = b[p]
+    if c < 0x80:
+        return c, p + 1
+    result = c & 0x7F
+    shift = 7
+    p += 1
+    while True:
+        c = b[p]
+        p += 1
+        result |= (c & 0x7F) << shift
+        if c < 0x80:
+            return result, p
+        shift += 7
+        if shift > 63:
+            raise _Fallback("varint too long")
+
+
+def _fields(b: bytes, p: int, e: int) -> list[tuple[int, int, int, int]]:
+    """All fields of the message ``b[p:e]`` as (number, wire type, value start, value end);
+    for varints the 4th item is the decoded value instead of an end."""
+    out = []
+    while p < e:
+        key, p = _read_varint(b, p)
+        fnum, wt = key >> 3, key & 7
+        if wt == _WT_VARINT:
+            v, p = _read_varint(b, p)
+            out.append((fnum, wt, p, v))
+        elif wt == _WT_LEN:
+            n, p = _read_varint(b, p)
+            out.append((fnum, wt, p, p + n))
+            p += n
+        elif wt == _WT_I64:
+            out.append((fnum, wt, p, p + 8))
+            p += 8
+        elif wt == _WT_I32:
+            out.append((fnum, wt, p, p + 4))
+            p += 4
+        else:
+            raise _Fallback(f"wire type {wt}")
+    if p != e:
+        raise _Fallback("message overruns its length")
+    return out
+
+
+def _signed(v: int, bits: int = 64) -> int:
+    """Two's complement reinterpretation of a varint as int32/int64."""
+    if v >= 1 << (bits - 1):
+        v -= 1 << 64 if v >= 1 << 63 else 1 << bits
+    return v
+
+
+def _scan_runs(
+    b: bytes,
+    buf: np.ndarray,
+    p: np.ndarray,
+    z: np.ndarray,
+    tag: int,
+    other: object,
+    cap: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Find the value starts of every ``tag`` record (a length-delimited field with a 1-byte
+    tag and 1-byte length) in many messages ``b[p[g]:z[g]]`` at once.
+
+    Consecutive records of equal length are found in one vectorized step per run: from a
+    record of size ``S`` at ``q``, the candidates ``q + S*i`` are checked for the same tag and
+    length byte until the first mismatch (exact, since each checked position is the start of a
+    record when all before it matched). Other fields are handed one at a time to
+    ``other(g, pos) -> next pos`` (Python). ``cap[g]`` bounds the number of records of group
+    ``g``. Returns (group, value start) arrays sorted by group, then position.
+    """
+    handle = other  # callable(g: int, pos: int) -> int
+    p = p.astype(np.int64).copy()
+    z = z.astype(np.int64)
+    left = None if cap is None else cap.astype(np.int64).copy()
+    last = buf.shape[0] - 1
+    out_g: list[np.ndarray] = []
+    out_s: list[np.ndarray] = []
+    for _ in range(100_000):
+        live = p < z
+        need = np.flatnonzero(live & (buf[np.minimum(p, last)] != tag))
+        while need.size:
+            for g in need.tolist():
+                p[g] = handle(g, int(p[g]))  # type: ignore[operator]
+            live = p < z
+            need = np.flatnonzero(live & (buf[np.minimum(p, last)] != tag))
+        act = np.flatnonzero(live)
+        if act.size == 0:
+            break
+        q = p[act]
+        ln = buf[q + 1].astype(np.int64)
+        if (ln & 0x80).any():
+            raise _Fallback("sub-message longer than 127 bytes")
+        size = ln + 2
+        c = (z[act] - q) // size
+        if left is not None:
+            c = np.minimum(c, left[act])
+        if (c < 1).any():
+            raise _Fallback("record overruns its message")
+        tot = int(c.sum())
+        first = np.cumsum(c) - c
+        rep = np.repeat(np.arange(act.size), c)
+        li = np.arange(tot) - first[rep]
+        cand = q[rep] + size[rep] * li
+        ok = (buf[cand] == tag) & (buf[cand + 1] == ln[rep])
+        k = np.minimum.reduceat(np.where(ok, c[rep], li), first)
+        keep = li < k[rep]
+        out_g.append(act[rep[keep]])
+        out_s.append(cand[keep] + 2)
+        p[act] = q + size * k
+        if left is not None:
+            left[act] -= k
+    else:
+        raise _Fallback("too many runs")
+    if not out_g:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    g_all = np.concatenate(out_g)
+    s_all = np.concatenate(out_s)
+    order = np.argsort(g_all, kind="stable")
+    return g_all[order], s_all[order]
+
+
+def _fixed_table(spec: dict[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Lookup tables tag byte -> (field number or -1, byte width incl. tag) for
+    single-byte-tag fields: ``spec`` maps field number -> wire type (I64, I32 or VARINT)."""
+    fnum = np.full(256, -1, np.int64)
+    width = np.zeros(256, np.int64)
+    for f, wt in spec.items():
+        tag = (f << 3) | wt
+        assert tag < 0x80
+        fnum[tag] = f
+        width[tag] = {_WT_I64: 9, _WT_I32: 5, _WT_VARINT: 2}[wt]
+    return fnum, width
+
+
+_STATE_TABLE = _fixed_table(
+    {2: _WT_I64, 3: _WT_I64, 4: _WT_I64, **{f: _WT_I32 for f in range(5, 11)}, 11: _WT_VARINT}
+)
+_POINT_TABLE = _fixed_table({1: _WT_I64, 2: _WT_I64, 3: _WT_I64})
+
+
+def _decode_fixed_records(
+    buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, table: tuple[np.ndarray, np.ndarray], nf: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorized decode of many small messages whose fields are fixed64/fixed32/1-byte
+    varints with 1-byte tags. Walks all records in lockstep, one field per iteration.
+
+    Returns ``offsets`` ``[nf, R]`` (value start of the last occurrence of each field number,
+    -1 when absent) and ``present`` ``[R]`` uint16 bitmask of the field numbers seen.
+    """
+    fnum_t, width_t = table
+    r = starts.shape[0]
+    offsets = np.full((nf, r), -1, np.int64)
+    present = np.zeros(r, np.uint16)
+    pos = starts.copy()
+    # Canonical records (every field once, in field-number order, as protobuf serializers
+    # write them) are decoded at fixed relative offsets in one step; the rest in lockstep.
+    layout = [(int(t), int(fnum_t[t]), int(width_t[t])) for t in np.flatnonzero(fnum_t >= 0)]
+    layout.sort(key=lambda x: x[1])
+    canon_len = sum(w for _, _, w in layout)
+    rows = np.flatnonzero((ends - starts) == canon_len)
+    ok = np.ones(rows.shape[0], bool)
+    rel = 0
+    for tag, _f, w in layout:
+        ok &= buf[starts[rows] + rel] == tag
+        if w == 2:
+            ok &= buf[starts[rows] + rel + 1] < 0x80
+        rel += w
+    rows = rows[ok]
+    rel = 0
+    mask = 0
+    for _tag, f, w in layout:
+        offsets[f, rows] = starts[rows] + rel + 1
+        mask |= 1 << f
+        rel += w
+    present[rows] = mask
+    pos[rows] = ends[rows]
+    act = np.flatnonzero(pos < ends)
+    for _ in range(64):
+        if act.size == 0:
+            break
+        p = pos[act]
+        tag = buf[p]
+        f = fnum_t[tag]
+        if (f < 0).any():
+            raise _Fallback("unexpected field in fixed-layout record")
+        w = width_t[tag]
+        vint = w == 2
+        if vint.any() and (buf[p[vint] + 1] & 0x80).any():
+            raise _Fallback("multi-byte varint in fixed-layout record")
+        offsets[f, act] = p + 1
+        present[act] |= (np.uint16(1) << f.astype(np.uint16)).astype(np.uint16)
+        pos[act] = p + w
+        act = act[pos[act] < ends[act]]
+    else:
+        raise _Fallback("too many fields in a record")
+    if not np.array_equal(pos, ends):
+        raise _Fallback("record fields overrun the record")
+    return offsets, present
+
+
+def _gather(buf: np.ndarray, off: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Values of a fixed-width field at byte offsets ``off`` (-1: absent -> 0)."""
+    dt = np.dtype(dtype)
+    out = np.zeros(off.shape[0], dt.newbyteorder("="))
+    m = off >= 0
+    if m.all():
+        idx = off[:, None] + np.arange(dt.itemsize)
+        out = buf[idx].view(dt).reshape(-1).astype(dt.newbyteorder("="), copy=False)
+    elif m.any():
+        idx = off[m, None] + np.arange(dt.itemsize)
+        out[m] = buf[idx].view(dt).reshape(-1)
+    return out.reshape(shape)
+
+
+def _decode_points(buf: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """``[P, 3]`` float64 MapPoints whose value starts are ``st`` (lengths precede them)."""
+    if not st.size:
+        return np.zeros((0, 3), np.float64)
+    en = st + buf[st - 1].astype(np.int64)
+    off, _ = _decode_fixed_records(buf, st, en, _POINT_TABLE, 4)
+    if (off[1] >= 0).all() and (off[2] == off[1] + 9).all() and (off[3] == off[1] + 18).all():
+        # canonical x, y, z: one gather of the 24 value bytes of each point
+        idx = off[1][:, None] + _XYZ_BYTES
+        return buf[idx].view("<f8").astype(np.float64, copy=False)
+    return np.stack([_gather(buf, off[k], "<f8", (st.shape[0],)) for k in (1, 2, 3)], axis=1)
+
+
+_XYZ_BYTES = np.concatenate([np.arange(8), np.arange(9, 17), np.arange(18, 26)])
+
+
+# --------------------------------------------------------------------------------------
+# fast decoder
+# --------------------------------------------------------------------------------------
+
+
+_FAST_ERRORS = (_Fallback, IndexError, ValueError, UnicodeDecodeError, _PbDecodeError)
+
+
+def decode_scenario(payload: bytes) -> Scenario:
+    """Decode a serialized ``Scenario`` (fast path; identical to :func:`decode_scenario_generic`).
+
+    Raises :class:`DecodeError` when the bytes are not a decodable ``Scenario``.
+    """
+    b = bytes(payload)
+    try:
+        scn, cols = _fast_decode(b)
+    except _FAST_ERRORS:
+        return decode_scenario_generic(b)
+    return replace(scn, map_features=cols.to_features())
+
+
+def decode_scenario_columns(payload: bytes) -> tuple[Scenario, MapColumns]:
+    """Like :func:`decode_scenario` but the map features come as :class:`MapColumns` (the
+    returned scenario's ``map_features`` is empty): what the Parquet writer needs, without
+    creating a Python object per neighbour and boundary."""
+    b = bytes(payload)
+    try:
+        return _fast_decode(b)
+    except _FAST_ERRORS:
+        scn = decode_scenario_generic(b)
+        return replace(scn, map_features=()), MapColumns.from_features(scn.map_features)
+
+
+def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
+    buf = np.frombuffer(b, np.uint8)
+    top = _fields(b, 0, len(b))
+    ts_off: list[int] = []
+    ts_packed: list[np.ndarray] = []
+    tracks: list[tuple[int, int]] = []
+    dms: list[tuple[int, int]] = []
+    feats: list[tuple[int, int]] = []
+    ttp: list[tuple[int, int]] = []
+    ooi: list[int] = []
+    sid = ""
+    sdc = 0
+    cti = 0
+    for fnum, wt, a, z in top:
+        if fnum == 1:
+            if wt == _WT_I64:
+                ts_off.append(a)
+            elif wt == _WT_LEN:
+                if ts_off or (z - a) % 8:
+                    raise _Fallback("mixed packed timestamps")
+                ts_packed.append(np.frombuffer(b, "<f8", (z - a) // 8, a))
+            else:
+                raise _Fallback("timestamps wire type")
+        elif fnum == 2 and wt == _WT_LEN:
+            tracks.append((a, z))
+        elif fnum == 4:
+            if wt == _WT_VARINT:
+                ooi.append(_signed(z, 32))
+            elif wt == _WT_LEN:
+                for _f, _w, _a, v in _packed_varints(b, a, z):
+                    ooi.append(_signed(v, 32))
+            else:
+                raise _Fallback("objects_of_interest wire type")
+        elif fnum == 5 and wt == _WT_LEN:
+            sid = b[a:z].decode("utf-8")
+        elif fnum == 6 and wt == _WT_VARINT:
+            sdc = _signed(z, 32)
+        elif fnum == 7 and wt == _WT_LEN:
+            dms.append((a, z))
+        elif fnum == 8 and wt == _WT_LEN:
+            feats.append((a, z))
+        elif fnum == 10 and wt == _WT_VARINT:
+            cti = _signed(z, 32)
+        elif fnum == 11 and wt == _WT_LEN:
+            ttp.append((a, z))
+        elif fnum in (1, 2, 4, 5, 6, 7, 8, 10, 11):
+            raise _Fallback(f"field {fnum} with wire type {wt}")
+        # other field numbers (lidar 12, camera 13, unknown) are skipped, as the generic path does
+    if ts_packed:
+        ts = np.concatenate(ts_packed).astype(np.float64)
+    else:
+        ts = _gather(buf, np.asarray(ts_off, np.int64), "<f8", (len(ts_off),))
+    t = ts.shape[0]
+
+    # ---- tracks
+    n = len(tracks)
+    ids = np.zeros(n, np.int64)
+    types = np.zeros(n, np.int8)
+
+    def track_field(g: int, q: int) -> int:
+        c = b[q]
+        if c == 0x08:
+            v, q = _read_varint(b, q + 1)
+            ids[g] = _signed(v, 32)
+        elif c == 0x10:
+            v, q = _read_varint(b, q + 1)
+            types[g] = _signed(v, 32)
+        else:
+            raise _Fallback("unexpected field in Track")
+        return q
+
+    ta = np.array([a for a, _ in tracks], np.int64)
+    tz = np.array([z for _, z in tracks], np.int64)
+    grp, st = _scan_runs(b, buf, ta, tz, 0x1A, track_field, np.full(n, t, np.int64))
+    if grp.shape[0] != n * t:
+        raise _Fallback("track length differs from timestamps")
+    en = st + buf[st - 1].astype(np.int64)
+    off, pres = _decode_fixed_records(buf, st, en, _STATE_TABLE, 12)
+    shape = (n, t)
+    cols: dict[str, np.ndarray] = {}
+    for name in _F64_STATE:
+        cols[name] = _gather(buf, off[STATE_FIELDS[name]], "<f8", shape)
+    for name in _F32_STATE:
+        cols[name] = _gather(buf, off[STATE_FIELDS[name]], "<f4", shape)
+    voff = off[11]
+    valid = np.zeros(st.shape[0], bool)
+    m = voff >= 0
+    valid[m] = buf[voff[m]] != 0
+    tr = Tracks(
+        object_id=ids,
+        object_type=types,
+        **cols,
+        valid=valid.reshape(shape),
+        present=pres.reshape(shape),
+    )
+
+    # ---- dynamic map states: parsed by upb as one DynamicMap-like fragment per step
+    signals = _decode_signals(b, dms)
+
+    # ---- map features
+    features = _decode_features(b, buf, feats)
+
+    # ---- tracks to predict
+    k_idx, k_diff = [], []
+    for a, z in ttp:
+        ti, di = 0, 0
+        for f, wt, _a, v in _fields(b, a, z):
+            if wt != _WT_VARINT:
+                raise _Fallback("RequiredPrediction wire type")
+            if f == 1:
+                ti = _signed(v, 32)
+            elif f == 2:
+                di = _signed(v, 32)
+        k_idx.append(ti)
+        k_diff.append(di)
+    scn = Scenario(
+        scenario_id=sid,
+        timestamps_seconds=ts,
+        current_time_index=cti,
+        sdc_track_index=sdc,
+        tracks=tr,
+        map_features=(),
+        signal_states=signals,
+        num_dynamic_map_states=len(dms),
+        tracks_to_predict=np.array(k_idx, np.int32),
+        tracks_to_predict_difficulty=np.array(k_diff, np.int8),
+        objects_of_interest=np.array(ooi, np.int32),
+    )
+    return scn, features
+
+
+def _packed_varints(b: bytes, a: int, z: int) -> list[tuple[int, int, int, int]]:
+    out = []
+    p = a
+    while p < z:
+        v, p = _read_varint(b, p)
+        out.append((0, 0, p, v))
+    if p != z:
+        raise _Fallback("packed varints overrun")
+    return out
+
+
+def _decode_signals(b: bytes, dms: list[tuple[int, int]]) -> SignalStates:
+    """Lane states of all steps, parsed by upb (about a thousand small messages)."""
+    steps: list[np.ndarray] = []
+    lanes: list[int] = []
+    states: list[int] = []
+    stops: list[tuple[float, float, float]] = []
+    for step, (a, z) in enumerate(dms):
+        msg = scenario_pb2.DynamicMapState.FromString(b[a:z])
+        ls_all = msg.lane_states
+        k = len(ls_all)
+        if not k:
+            continue
+        steps.append(np.full(k, step, np.int32))
+        for ls in ls_all:
+            lanes.append(ls.lane)
+            states.append(ls.state)
+            sp = ls.stop_point
+            stops.append((sp.x, sp.y, sp.z))
+    return SignalStates(
+        step=np.concatenate(steps) if steps else np.zeros(0, np.int32),
+        lane_id=np.array(lanes, np.int64),
+        state=np.array(states, np.int8),
+        stop_point=np.array(stops, np.float64).reshape(len(stops), 3),
+    )
+
+
+_KIND_BY_FIELD = {int(k): k for k in MapFeatureKind}
+
+
+def _decode_features(b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]) -> MapColumns:
+    """Map features: points via the vectorized decoder, the rest via upb on the remaining
+    fields of each kind's sub-message (concatenated protobuf fields form a valid message;
+    repeated fields keep their order of appearance)."""
+    nf = len(feats)
+    ids: list[int] = []
+    kinds: list[MapFeatureKind] = []
+    sa = np.zeros(nf, np.int64)
+    sz = np.zeros(nf, np.int64)
+    for i, (a, z) in enumerate(feats):
+        fid = 0
+        kind: MapFeatureKind | None = None
+        for fnum, wt, va, vz in _fields(b, a, z):
+            if fnum == 1 and wt == _WT_VARINT:
+                fid = _signed(vz)
+            elif fnum in _KIND_BY_FIELD and wt == _WT_LEN:
+                if kind is not None:
+                    raise _Fallback("several feature_data members")
+                kind, sa[i], sz[i] = _KIND_BY_FIELD[fnum], va, vz
+            elif fnum == 1 or fnum in _KIND_BY_FIELD:
+                raise _Fallback("map feature wire type")
+        if kind is None:
+            raise _Fallback("map feature without data")
+        ids.append(fid)
+        kinds.append(kind)
+    rest: list[list[bytes]] = [[] for _ in range(nf)]
+    pfield = [_POINTS_FIELD[k] for k in kinds]
+
+    def rest_field(g: int, q: int) -> int:
+        # Before the first points record: the few leading scalar fields, one by one.
+        # After it: the whole remainder at once; upb parses it below, and a points record
+        # hidden in it (which would break the order of points) sends us to the fallback.
+        end = int(sz[g])
+        if q > sa[g]:
+            rest[g].append(b[q:end])
+            return end
+        ptag = (pfield[g] << 3) | _WT_LEN
+        q0 = q
+        while q < end and b[q] != ptag:
+            key, q = _read_varint(b, q)
+            wt = key & 7
+            if wt == _WT_VARINT:
+                _, q = _read_varint(b, q)
+            elif wt == _WT_LEN:
+                ln, q = _read_varint(b, q)
+                q += ln
+            elif wt == _WT_I64:
+                q += 8
+            elif wt == _WT_I32:
+                q += 4
+            else:
+                raise _Fallback("wire type")
+        if q > end:
+            raise _Fallback("sub-message overrun")
+        rest[g].append(b[q0:q])
+        return q
+
+    # The points tag is 0x0a/0x12/0x42 depending on the kind: scan each tag's kinds in turn.
+    grp_parts, st_parts = [], []
+    for ptag in sorted({(f << 3) | _WT_LEN for f in pfield}):
+        sel = np.array([((f << 3) | _WT_LEN) == ptag for f in pfield], bool)
+        idx = np.flatnonzero(sel)
+        g, st = _scan_runs(b, buf, sa[idx], sz[idx], ptag, lambda g, q, idx=idx: rest_field(int(idx[g]), q))
+        grp_parts.append(idx[g])
+        st_parts.append(st)
+    grp = np.concatenate(grp_parts) if grp_parts else np.zeros(0, np.int64)
+    st = np.concatenate(st_parts) if st_parts else np.zeros(0, np.int64)
+    order = np.argsort(grp, kind="stable")
+    grp, st = grp[order], st[order]
+    counts = np.bincount(grp, minlength=nf)
+    pts = _decode_points(buf, st)
+    cb = _Builder(nf)
+    for i in range(nf):
+        kind = kinds[i]
+        if kind == MapFeatureKind.STOP_SIGN and counts[i] > 1:
+            raise _Fallback("several stop sign positions")
+        sub = _SUB_CLASS[kind].FromString(b"".join(rest[i]))
+        if kind == MapFeatureKind.LANE:
+            if len(sub.polyline):  # type: ignore[attr-defined]
+                raise _Fallback("points interleaved with other fields")
+            _lane_columns(cb, i, sub)  # type: ignore[arg-type]
+        elif kind == MapFeatureKind.STOP_SIGN:
+            if sub.HasField("position"):  # type: ignore[attr-defined]
+                raise _Fallback("stop sign position outside the scanned run")
+            cb.add_lists(i, (), (), sub.lane)  # type: ignore[attr-defined]
+        else:
+            if len(getattr(sub, _KIND_FIELD[kind][1])):
+                raise _Fallback("points interleaved with other fields")
+            if kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
+                cb.line_type[i] = sub.type  # type: ignore[attr-defined]
+    return cb.finish(
+        np.array(ids, np.int64), np.array([int(k) for k in kinds], np.int8), offsets_of(counts), pts
+    )
+
+
+def _lane_columns(cb: _Builder, i: int, lane: map_pb2.LaneCenter) -> None:
+    cb.lane_type[i] = lane.type
+    cb.speed[i] = lane.speed_limit_mph
+    cb.interp[i] = lane.interpolating
+    cb.add_lists(i, lane.entry_lanes, lane.exit_lanes, ())
+    for side, nbs in ((0, lane.left_neighbors), (1, lane.right_neighbors)):
+        k = len(nbs)
+        if not k:
+            continue
+        cb.nb_count[side][i] = k
+        rows, bcount, brows = cb.nb_rows[side], cb.nb_bcount[side], cb.nb_brows[side]
+        for n in nbs:
+            rows.append(
+                (n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index, n.neighbor_end_index)
+            )
+            bs = n.boundaries
+            bcount.append(len(bs))
+            brows.extend((x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type) for x in bs)
+    for side, segs in ((0, lane.left_boundaries), (1, lane.right_boundaries)):
+        k = len(segs)
+        if k:
+            cb.b_count[side][i] = k
+            cb.b_rows[side].extend(
+                (x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type) for x in segs
+            )
+
+
+def encode_scenario(scn: Scenario) -> bytes:
+    """Serialize ``scn`` as a ``Scenario`` message (the bytes of :func:`scenario_to_proto`)."""
+    return scenario_to_proto(scn).SerializeToString()

@@ -1,0 +1,100 @@
+"""Fast checks of the demo's pieces: CLI wiring, configuration, WOMD sample discovery, schedule."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import typer
+from sparmodel.demo import BudgetConfig, DemoConfig, find_womd_sample, with_overrides
+from sparmodel.demo_cli import register
+from typer.testing import CliRunner
+
+
+def _app() -> typer.Typer:
+    app = typer.Typer()
+
+    @app.callback()
+    def main() -> None:  # a group, so "demo" stays a sub-command as in sparmodel's CLI
+        pass
+
+    register(app)
+    return app
+
+
+def test_cli_help_has_example() -> None:
+    res = CliRunner().invoke(_app(), ["demo", "--help"], env={"COLUMNS": "120"})
+    assert res.exit_code == 0, res.output
+    for word in ("--out", "--minutes", "--scenes", "--womd", "--seed", "Example"):
+        assert word in res.output
+    assert "sparmodel demo --out demo_out --minutes 4" in res.output
+
+
+def test_cli_rejects_bad_values(tmp_path: Path) -> None:
+    app, env = _app(), {"COLUMNS": "400"}
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--scenes", "1"], env=env)
+    assert res.exit_code != 0 and "--scenes" in res.output
+    missing = tmp_path / "nope.tfrecord"
+    res = CliRunner().invoke(
+        app, ["demo", "--out", str(tmp_path), "--womd", str(missing)], env=env
+    )
+    assert res.exit_code != 0 and "no such file or folder" in res.output
+    assert not (tmp_path / "synthetic").exists()  # refused before any work
+
+
+def test_demo_config_split_and_validation() -> None:
+    cfg = DemoConfig(scenes=300)
+    assert (cfg.num_train, cfg.num_heldout) == (240, 60)
+    small = DemoConfig(scenes=20)
+    assert (small.num_train, small.num_heldout) == (12, 8)
+    assert DemoConfig(scenes=5).num_heldout == 4  # never all of them
+    assert with_overrides(cfg, minutes=None, scenes=40).scenes == 40
+    assert with_overrides(cfg, minutes=None).minutes == cfg.minutes
+    g = cfg.graph_config()
+    assert (g.radius, g.strategy, g.max_lane_length) == (30.0, "OFF", None)
+    assert cfg.model_config().variant == "full"
+    with pytest.raises(ValueError, match="--minutes"):
+        DemoConfig(minutes=0)
+    with pytest.raises(ValueError, match="--scenes"):
+        DemoConfig(scenes=1)
+
+
+def test_budget_schedule() -> None:
+    b = BudgetConfig(seconds=60, lr=1e-3, min_lr=1e-5, warmup_steps=10)
+    assert b.lr_at(0, 0.0) == pytest.approx(1e-4)  # first warm-up step
+    assert b.lr_at(9, 0.0) == pytest.approx(1e-3)
+    assert b.lr_at(100, 0.5) == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5)
+    assert b.lr_at(100, 1.0) == pytest.approx(1e-5)
+    assert b.lr_at(100, 3.0) == pytest.approx(1e-5)  # clamped past the budget
+    values = [b.lr_at(50, f / 10) for f in range(11)]
+    assert all(x >= y for x, y in zip(values, values[1:], strict=False))
+    with pytest.raises(ValueError, match="seconds"):
+        BudgetConfig(seconds=0)
+    with pytest.raises(ValueError, match="min_lr"):
+        BudgetConfig(seconds=1, lr=1e-4, min_lr=1e-3)
+    assert math.isclose(BudgetConfig(seconds=1, warmup_steps=0).lr_at(0, 0), 1e-3)
+
+
+def test_find_womd_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    f = tmp_path / "womd" / "motion_data_one_scenario.tfrecord"
+    f.parent.mkdir()
+    f.write_bytes(b"")
+    assert find_womd_sample(f) == f
+    assert find_womd_sample(f.parent) == f
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        find_womd_sample(tmp_path / "missing.tfrecord")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(FileNotFoundError, match="no TFRecord file"):
+        find_womd_sample(empty)
+    monkeypatch.setenv("SPARSCENE_DATA", str(tmp_path))
+    assert find_womd_sample() == f
+    monkeypatch.setenv("SPARSCENE_DATA", str(empty))
+    assert find_womd_sample() is None
+    monkeypatch.delenv("SPARSCENE_DATA")
+    repo = tmp_path / "repo"
+    (tmp_path / "shared" / "data" / "womd").mkdir(parents=True)
+    g = tmp_path / "shared" / "data" / "womd" / "motion_data_one_scenario.tfrecord"
+    g.write_bytes(b"")
+    assert find_womd_sample(repo_root=repo) == g

@@ -1,0 +1,62 @@
+"""DDP on 2 CPU ranks (gloo) equals one process on the union of both ranks' batches."""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from graph_factory import random_graph
+
+from sparmodel.config import ModelConfig
+from sparmodel.data import collate_scenes
+from sparmodel.model import SparSceneModel
+from sparmodel.train import make_optimizer, train_step
+
+CFG = ModelConfig.preset("tiny", mode_scores=True)
+
+
+def _graphs():
+    # different sizes per rank so the global-count normalisation matters
+    return [random_graph(i, num_agents=5 + 3 * i, num_lanes=8) for i in range(4)]
+
+
+def _worker(rank: int, init: str, out: str) -> None:
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        torch.manual_seed(0)
+        model = SparSceneModel(CFG)
+        ddp = torch.nn.parallel.DistributedDataParallel(model)
+        opt = make_optimizer(ddp, lr=1e-3)
+        graphs = _graphs()
+        batch = collate_scenes(graphs[:1] if rank == 0 else graphs[1:])
+        stats = train_step(ddp, batch, opt, grad_clip=0.5)
+        if rank == 0:
+            grads = {n: p.grad.clone() for n, p in model.named_parameters()}
+            torch.save({"state": model.state_dict(), "loss": stats.loss, "grads": grads}, out)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_rank_step_equals_single_process_union(tmp_path):
+    init = f"file://{tmp_path / 'pg_init'}"
+    out = str(tmp_path / "rank0.pt")
+    mp.spawn(_worker, args=(init, out), nprocs=2, join=True)
+    ddp_result = torch.load(out, weights_only=True)
+
+    torch.manual_seed(0)
+    model = SparSceneModel(CFG)
+    initial = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = make_optimizer(model, lr=1e-3)
+    stats = train_step(model, collate_scenes(_graphs()), opt, grad_clip=0.5)
+    assert abs(stats.loss - ddp_result["loss"]) < 1e-6 * max(1.0, stats.loss)
+    for n, p in model.named_parameters():  # all-reduced (clipped) gradients agree
+        torch.testing.assert_close(ddp_result["grads"][n], p.grad, rtol=1e-5, atol=1e-7)
+    moved = 0
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(ddp_result["state"][k], v, rtol=0, atol=1e-6)
+        moved += int(not torch.equal(v, initial[k]))
+    assert moved > 10  # the step really changed the weights
+    assert not os.environ.get("WORLD_SIZE")
