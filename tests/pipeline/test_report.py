@@ -85,9 +85,11 @@ def test_training_curve_png(tmp_path: Path) -> None:
     assert empty.stat().st_size > 0
 
 
-def _tiny_scenario() -> Scenario:
+def _tiny_scenario(
+    speeds: tuple[float, float, float] = (8.0, 0.0, 1.2), sid: str = "tiny-1"
+) -> Scenario:
     n, t = 3, 91
-    states = _straight_states(n, np.array([8.0, 0.0, 1.2]))
+    states = _straight_states(n, np.array(speeds))
     f32 = np.float32
     tracks = Tracks(
         object_id=np.array([11, 22, 33], np.int64),
@@ -115,7 +117,7 @@ def _tiny_scenario() -> Scenario:
     )  # fmt: skip
     stop = MapFeature(id=11, kind=MapFeatureKind.STOP_SIGN, points=np.array([[58.0, 0, 0]]))
     return Scenario(
-        scenario_id="tiny-1",
+        scenario_id=sid,
         timestamps_seconds=np.arange(t) * 0.1,
         current_time_index=10,
         sdc_track_index=0,
@@ -156,14 +158,17 @@ def test_scene_picture(tmp_path: Path) -> None:
 
 def test_pick_scenes_prefers_moving_objects() -> None:
     scn = _tiny_scenario()
-    still = Scenario(**{**scn.__dict__, "scenario_id": "tiny-still"})
+    still = _tiny_scenario((0.0, 0.0, 0.0), "tiny-still")
+    # the still scene's predictions move far: the ground truth decides, not the predictions
+    far = _preds(scn, 6).trajectories * 10.0
     p = Predictions.concat(
         [
             _preds(scn, 6),
-            Predictions(("tiny-still",) * 2, np.array([11, 33]), np.zeros((2, 6, 80, 2)),
+            Predictions(("tiny-still",) * 2, np.array([11, 33]), far,
                         np.ones((2, 6), np.float32), STEPS_10HZ),
         ]
     )  # fmt: skip
     assert rep.pick_scenes([still, scn], p, 1) == [1]
     assert rep.pick_scenes([still, scn], p, 5) == [1, 0]
+    assert rep.pick_scenes([still, scn], p, 0) == []
     assert rep.safe_name("a/b c:d") == "a_b_c_d"

@@ -68,11 +68,16 @@ def alignment(scn: Scenario, radius: float) -> dict[int, set[int]]:
 
 
 def oracle_edges(
-    scn: Scenario, radius: float, strategy: str
+    scn: Scenario,
+    radius: float,
+    strategy: str,
+    graphs: dict[str, nx.DiGraph] | None = None,
+    al: dict[int, set[int]] | None = None,
 ) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
-    """``(L2A, A2A)`` edge sets by id."""
-    graphs = lane_graphs(scn)
-    al = alignment(scn, radius)
+    """``(L2A, A2A)`` edge sets by id (``graphs``/``al``: precomputed ``lane_graphs`` and
+    ``alignment``, to share between strategies)."""
+    graphs = lane_graphs(scn) if graphs is None else graphs
+    al = alignment(scn, radius) if al is None else al
     oid, _, visible = agents_of(scn)
     vis = [int(o) for o, v in zip(oid, visible, strict=True) if v]
     reach_cache: dict[int, set[int]] = {}

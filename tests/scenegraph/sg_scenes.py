@@ -180,8 +180,13 @@ def random_scenario(
         p = np.asarray(lane.points)[int(rng.integers(len(lane.points)))]
         q = p + rng.normal(0, 3.0, size=2)
         agents.append(
-            Agent(float(q[0]), float(q[1]), float(rng.uniform(-np.pi, np.pi)),
-                  visible=bool(rng.random() < 0.8), speed=float(rng.uniform(0, 10)))  # fmt: skip
+            Agent(
+                float(q[0]),
+                float(q[1]),
+                float(rng.uniform(-np.pi, np.pi)),
+                visible=bool(rng.random() < 0.8),
+                speed=float(rng.uniform(0, 10)),
+            )  # fmt: skip
         )
     return make_scenario(lanes, agents, scenario_id=f"random-{seed}")
 
@@ -221,3 +226,21 @@ def transform_scenario(scn: Scenario, angle: float, tx: float, ty: float) -> Sce
         p[:, 0], p[:, 1] = xy(f.points[:, 0], f.points[:, 1])
         feats.append(replace(f, points=p))
     return replace(scn, tracks=tracks, map_features=tuple(feats))
+
+
+_SYNTH: dict[tuple[int, str], Scenario] = {}
+
+
+def synthetic(seed: int, preset: str = "womd") -> Scenario:
+    """``womd_io.synthetic.generate_scenario(seed, SynthConfig.preset(preset))``, generated
+    once per session; skips the calling test when the generator is not available."""
+    key = (seed, preset)
+    if key not in _SYNTH:
+        try:
+            from womd_io.synthetic import SynthConfig, generate_scenario
+        except ImportError:
+            import pytest
+
+            pytest.skip("womd_io.synthetic.generate_scenario is not available")
+        _SYNTH[key] = generate_scenario(seed, SynthConfig.preset(preset))
+    return _SYNTH[key]

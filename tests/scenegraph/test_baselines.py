@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scenegraph.baselines import (
     build_dense_graph,
     build_distance_graph,
@@ -335,3 +337,33 @@ def test_baselines_on_collated_built_graphs() -> None:
             np.concatenate([edge_lengths(g, "A2A") for g in graphs]), 0.95, method="inverted_cdf"
         )
     )
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    phi=st.floats(-math.pi, math.pi),
+    tx=st.floats(-1e4, 1e4),
+    ty=st.floats(-1e4, 1e4),
+)
+def test_distance_graph_is_invariant_to_a_rigid_motion(seed, phi, tx, ty) -> None:
+    # moving the whole scene (up to 10 km, any rotation) changes neither the edge sets nor
+    # the edge geometry in the receivers' frames
+    rng = np.random.default_rng(seed)
+    na, nl = 25, 15
+    ap = np.column_stack([rng.uniform(0, 80, (na, 2)), rng.uniform(-np.pi, np.pi, na)])
+    lp = np.column_stack([rng.uniform(0, 80, (nl, 2)), rng.uniform(-np.pi, np.pi, nl)])
+    rot = np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+
+    def move(p):
+        return np.column_stack([p[:, :2] @ rot.T + [tx, ty], p[:, 2] + phi])
+
+    kw = {"lane_length": rng.uniform(5, 40, nl), "visible": rng.random(na) < 0.8}
+    g0 = make_graph(agent_pose=ap, lane_pose=lp, **kw)
+    g1 = make_graph(agent_pose=move(ap), lane_pose=move(lp), **kw)
+    # (a pair within ~1e-12 m of a radius could flip under float64 rounding: probability ~0)
+    d0, d1 = build_distance_graph(g0, 15.0, 25.0), build_distance_graph(g1, 15.0, 25.0)
+    for name in ("L2A", "A2A"):
+        r0, r1 = d0.relations[name], d1.relations[name]
+        assert edge_set(r0) == edge_set(r1) and r0.num_edges > 0
+        np.testing.assert_allclose(r0.attr, r1.attr, atol=1e-4)

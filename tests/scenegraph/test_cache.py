@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -12,31 +11,12 @@ import pytest
 from scenegraph.build import build_scene_graph
 from scenegraph.cache import CacheError, build_cache, cache_dir_for, open_cache
 from scenegraph.config import GraphConfig
-from scenegraph.graph import AgentNodes, LaneNodes, SceneGraph
+from sg_checks import assert_graphs_equal
 from sg_scenes import random_scenario
 from womd_io.codec import encode_scenario
 from womd_io.tfrecord import write_records
 
 CFG = GraphConfig(radius=8.0, strategy="OF")
-
-
-def assert_graphs_equal(a: SceneGraph, b: SceneGraph) -> None:
-    assert a.scenario_ids == b.scenario_ids
-    for cls, na, nb in ((AgentNodes, a.agents, b.agents), (LaneNodes, a.lanes, b.lanes)):
-        for f in fields(cls):
-            va, vb = getattr(na, f.name), getattr(nb, f.name)
-            assert va.dtype == vb.dtype, f.name
-            np.testing.assert_array_equal(va, vb, err_msg=f.name)
-    assert a.relations.keys() == b.relations.keys()
-    for name, ra in a.relations.items():
-        rb = b.relations[name]
-        assert (ra.src, ra.dst) == (rb.src, rb.dst)
-        for k in ("indptr", "indices", "kind", "attr"):
-            va, vb = getattr(ra, k), getattr(rb, k)
-            assert va.dtype == vb.dtype, (name, k)
-            np.testing.assert_array_equal(va, vb, err_msg=f"{name}.{k}")
-    np.testing.assert_array_equal(a.agent_scene, b.agent_scene)
-    np.testing.assert_array_equal(a.lane_scene, b.lane_scene)
 
 
 @pytest.fixture(scope="module")
@@ -137,10 +117,14 @@ def test_job_array_and_incomplete_cache(source, tmp_path: Path) -> None:  # type
     src, _ = source
     path = build_cache(src, tmp_path, CFG, shard_index=1, num_shards=2)
     assert not (path / "shard-00000.json").exists() and (path / "shard-00001.json").exists()
-    with pytest.raises(CacheError, match=r"incomplete, shard shard-00000.arrow \(source a.tfrecord\)"):
+    with pytest.raises(
+        CacheError, match=r"incomplete, shard shard-00000.arrow \(source a.tfrecord\)"
+    ):
         open_cache(path)
     calls = []
-    build_cache(src, tmp_path, CFG, shard_index=0, num_shards=2, progress=lambda d, t: calls.append((d, t)))
+    build_cache(
+        src, tmp_path, CFG, shard_index=0, num_shards=2, progress=lambda d, t: calls.append((d, t))
+    )
     assert calls == [(1, 1)]
     assert len(open_cache(path)) == 5
     with pytest.raises(ValueError, match="shard_index < num_shards"):
@@ -174,8 +158,17 @@ def test_cli_build(source, tmp_path: Path) -> None:  # type: ignore[no-untyped-d
     src, _ = source
     res = CliRunner().invoke(
         app,
-        ["build", str(src), "--out", str(tmp_path), "--radius", "8", "--strategy", "OF",
-         "--no-progress"],  # fmt: skip
+        [
+            "build",
+            str(src),
+            "--out",
+            str(tmp_path),
+            "--radius",
+            "8",
+            "--strategy",
+            "OF",
+            "--no-progress",
+        ],  # fmt: skip
     )
     assert res.exit_code == 0, res.output
     assert "5 scenes" in res.output and CFG.config_hash()[:16] in res.output
@@ -193,7 +186,10 @@ def test_parquet_input(source, tmp_path: Path) -> None:  # type: ignore[no-untyp
     convert([src / "a.tfrecord", src / "b.tfrecord"], pq_dir, progress=False)
     path = build_cache(pq_dir, tmp_path / "graphs", CFG)
     cache = open_cache(path)
-    assert [s["name"] for s in cache.manifest["sources"]] == ["a.tfrecord.parquet", "b.tfrecord.parquet"]
+    assert [s["name"] for s in cache.manifest["sources"]] == [
+        "a.tfrecord.parquet",
+        "b.tfrecord.parquet",
+    ]
     assert len(cache) == 5
     for i, scn in enumerate(scenes):
         assert_graphs_equal(cache[i], build_scene_graph(scn, CFG))

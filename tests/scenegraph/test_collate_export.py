@@ -8,16 +8,17 @@ from scenegraph.build import build_scene_graph
 from scenegraph.collate import collate
 from scenegraph.config import GraphConfig
 from scenegraph.export import to_networkx, to_pyg, to_scipy
+from sg_checks import assert_graphs_equal, check_invariants
 from sg_scenes import random_scenario
-from test_cache import assert_graphs_equal
-from test_invariants import check_invariants
 
 CFG = GraphConfig(radius=8.0, strategy="OFF")
 
 
 @pytest.fixture(scope="module")
 def graphs() -> list:
-    return [build_scene_graph(random_scenario(s, num_lanes=12, num_agents=8), CFG) for s in range(3)]
+    return [
+        build_scene_graph(random_scenario(s, num_lanes=12, num_agents=8), CFG) for s in range(3)
+    ]
 
 
 def test_collate_block_diagonal(graphs) -> None:  # type: ignore[no-untyped-def]

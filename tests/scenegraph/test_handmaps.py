@@ -72,8 +72,7 @@ def test_lane_chain_kinds_and_geometry() -> None:
     g = build(CHAIN, CHAIN_AGENTS, radius=1.0, strategy="F")
     o = g.relations["L2L_O"]
     got = {
-        (int(s), int(d)): EdgeKind(int(k))
-        for s, d, k in zip(*o.edge_index(), o.kind, strict=True)
+        (int(s), int(d)): EdgeKind(int(k)) for s, d, k in zip(*o.edge_index(), o.kind, strict=True)
     }
     assert got[(1, 0)] == EdgeKind.SUCCESSOR and got[(0, 1)] == EdgeKind.PREDECESSOR
     assert len(got) == 6

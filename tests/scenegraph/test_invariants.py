@@ -6,40 +6,11 @@ import numpy as np
 import pytest
 from scenegraph.build import build_scene_graph
 from scenegraph.config import GraphConfig
-from scenegraph.graph import RELATIONS, SceneGraph
 from scenegraph.lanes import build_pieces, concat_polylines
-from shapely.geometry import LineString, Point
+from sg_checks import check_invariants
 from sg_scenes import Agent, Lane, make_scenario, random_scenario, straight
+from shapely.geometry import LineString, Point
 from womd_io.scenario import MapFeature, MapFeatureKind, SignalStates
-
-
-def check_invariants(g: SceneGraph) -> None:
-    n = {"agent": g.agents.num_nodes, "lane": g.lanes.num_nodes}
-    for name, r in g.relations.items():
-        assert (r.src, r.dst) == RELATIONS[name]
-        assert r.indptr.dtype == np.int64 and r.indices.dtype == np.int64
-        assert r.kind.dtype == np.int8 and r.attr.dtype == np.float32
-        assert r.indptr.shape == (n[r.dst] + 1,) and r.indptr[0] == 0
-        assert np.all(np.diff(r.indptr) >= 0) and r.indptr[-1] == r.num_edges
-        assert r.attr.shape == (r.num_edges, 4) and r.kind.shape == (r.num_edges,)
-        assert np.isfinite(r.attr).all()
-        if r.num_edges:
-            assert r.indices.min() >= 0 and r.indices.max() < n[r.src]
-        rows = r.targets()
-        key = rows * max(n[r.src], 1) + r.indices
-        assert np.all(np.diff(key) > 0), f"{name}: not sorted within rows or duplicated"
-        if r.src == r.dst:
-            assert not np.any(rows == r.indices), f"{name}: self loop"
-    vis = g.agents.visible
-    for name in ("L2A", "A2A"):
-        r = g.relations[name]
-        assert vis[r.targets()].all(), f"{name}: an invisible agent receives"
-    assert vis[g.relations["A2A"].indices].all()
-    a = g.agents
-    assert a.history.shape == (n["agent"], 11, 7) and a.future.shape == (n["agent"], 80, 2)
-    assert g.lanes.points.shape == (n["lane"], 11, 2)
-    for arr in (a.history, a.future, a.static, g.lanes.points):
-        assert np.isfinite(arr).all()
 
 
 @pytest.mark.parametrize("seed", range(6))

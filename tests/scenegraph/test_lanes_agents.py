@@ -27,8 +27,14 @@ def test_cutting_topology_carry_over() -> None:
     cut); lane 0 enters lane 1; lane 3 is a left neighbour of lane 1 along its last 10 m only."""
     lanes = [
         Lane(0, straight(-5, 0, 0, 0, 6), exits=[1]),
-        Lane(1, straight(0, 0, 25, 0, 26), entries=[0], exits=[2], left=[3],
-             neighbor_ranges={3: (15, 25, 0, 10)}),  # fmt: skip
+        Lane(
+            1,
+            straight(0, 0, 25, 0, 26),
+            entries=[0],
+            exits=[2],
+            left=[3],
+            neighbor_ranges={3: (15, 25, 0, 10)},
+        ),  # fmt: skip
         Lane(2, straight(25, 0, 30, 0, 6), entries=[1]),
         Lane(3, straight(15, 3.5, 25, 3.5, 11), right=[1], neighbor_ranges={1: (0, 10, 15, 25)}),
     ]
@@ -108,8 +114,21 @@ def test_test_split_without_future() -> None:
     tr = scn.tracks
     short = replace(
         tr,
-        **{k: getattr(tr, k)[:, :11] for k in ("center_x", "center_y", "center_z", "length",
-           "width", "height", "heading", "velocity_x", "velocity_y", "valid")},  # fmt: skip
+        **{
+            k: getattr(tr, k)[:, :11]
+            for k in (
+                "center_x",
+                "center_y",
+                "center_z",
+                "length",
+                "width",
+                "height",
+                "heading",
+                "velocity_x",
+                "velocity_y",
+                "valid",
+            )
+        },  # fmt: skip
     )
     scn = replace(scn, tracks=short, timestamps_seconds=scn.timestamps_seconds[:11])
     g = build_scene_graph(scn, GraphConfig())

@@ -5,17 +5,18 @@ from __future__ import annotations
 import pytest
 from scenegraph.build import build_scene_graph
 from scenegraph.config import GraphConfig
-from sg_oracle import graph_edges, oracle_edges
-from sg_scenes import load_real, random_scenario
+from sg_oracle import alignment, graph_edges, lane_graphs, oracle_edges
+from sg_scenes import load_real, random_scenario, synthetic
 
 STRATEGIES = ["", "F", "FF", "FFF", "O", "OF", "FO", "OFF", "OOO"]
 
 
 def check(scn, radius: float) -> None:  # type: ignore[no-untyped-def]
+    graphs, al = lane_graphs(scn), alignment(scn, radius)
     for strategy in STRATEGIES:
         g = build_scene_graph(scn, GraphConfig(radius=radius, strategy=strategy))
         l2a, a2a = graph_edges(g)
-        want_l2a, want_a2a = oracle_edges(scn, radius, strategy)
+        want_l2a, want_a2a = oracle_edges(scn, radius, strategy, graphs, al)
         assert l2a == want_l2a, (scn.scenario_id, strategy)
         assert a2a == want_a2a, (scn.scenario_id, strategy)
 
@@ -32,15 +33,14 @@ def test_oracle_random_maps(seed: int) -> None:
     check(random_scenario(seed), radius=5.0 if seed % 2 else 12.0)
 
 
-def _synthetic():  # type: ignore[no-untyped-def]
-    try:
-        from womd_io.synthetic import generate_scenario
-    except ImportError:
-        pytest.skip("womd_io.synthetic.generate_scenario is not available yet")
-    return generate_scenario
+# 50 synthetic scenes: 10 WOMD-sized (``womd`` preset, ~0.4 s each to generate) and 40 of the
+# ``small`` preset, to keep this folder's tests fast
+SYNTH_CASES = [(s, "womd") for s in range(10)] + [(s, "small") for s in range(10, 50)]
 
 
-@pytest.mark.parametrize("seed", range(50))
-def test_oracle_synthetic(seed: int) -> None:
-    generate_scenario = _synthetic()
-    check(generate_scenario(seed), radius=30.0)
+@pytest.mark.parametrize(("seed", "preset"), SYNTH_CASES)
+def test_oracle_synthetic(seed: int, preset: str) -> None:
+    scn = synthetic(seed, preset)
+    g = build_scene_graph(scn, GraphConfig(radius=30.0, strategy="OFF"))
+    assert g.agents.visible.sum() >= 2 and g.lanes.num_nodes > 10
+    check(scn, radius=30.0)

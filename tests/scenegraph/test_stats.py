@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -145,6 +146,9 @@ def test_outputs_csv_json_table(chain_stats: EdgeStats, tmp_path) -> None:
     assert j["summary"][1]["A2A_max"] == 1
     assert j["per_scene"][1]["counts"][0][col("L2A")] == 4
     assert not list(tmp_path.glob(".*"))  # no temp files left behind
+    mask = os.umask(0)
+    os.umask(mask)
+    assert p.stat().st_mode & 0o777 == 0o666 & ~mask  # not mkstemp's 0600
     console = Console(record=True, width=250)
     console.print(chain_stats.table())
     text = console.export_text()

@@ -12,7 +12,7 @@ from scenegraph.build import build_scene_graph
 from scenegraph.config import GraphConfig
 from scenegraph.geometry import wrap_angle
 from scenegraph.graph import AgentNodes, LaneNodes, SceneGraph
-from sg_scenes import load_real, random_scenario, transform_scenario
+from sg_scenes import load_real, random_scenario, synthetic, transform_scenario
 
 CFG = GraphConfig(radius=30.0, strategy="OFF")
 CUT = GraphConfig(radius=10.0, strategy="OF", max_lane_length=15.0)
@@ -42,7 +42,9 @@ def assert_same(a: SceneGraph, b: SceneGraph, angle: float, tx: float, ty: float
         np.testing.assert_allclose(rb.attr, ra.attr, atol=1e-4, err_msg=name)
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(t=transforms)
 def test_symmetry_real_scene(womd_sample_path, t) -> None:  # type: ignore[no-untyped-def]
     scn = load_real(womd_sample_path)
@@ -60,14 +62,8 @@ def test_symmetry_random_scenes(seed: int, t, cut: bool) -> None:  # type: ignor
 
 
 @settings(max_examples=5, deadline=None)
-@given(seed=st.integers(0, 1000), t=transforms)
+@given(seed=st.sampled_from(range(10)), t=transforms)
 def test_symmetry_synthetic(seed: int, t) -> None:  # type: ignore[no-untyped-def]
-    try:
-        from womd_io.synthetic import generate_scenario
-    except ImportError:
-        import pytest
-
-        pytest.skip("womd_io.synthetic.generate_scenario is not available yet")
-    scn = generate_scenario(seed)
+    scn = synthetic(seed)  # the oracle test's scenes (generated once per session)
     base = build_scene_graph(scn, CFG)
     assert_same(base, build_scene_graph(transform_scenario(scn, *t), CFG), *t)

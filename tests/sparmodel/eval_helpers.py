@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scenegraph.graph import RELATIONS, AgentNodes, LaneNodes, Relation, SceneGraph
 from womd_io.scenario import Scenario, SignalStates, Tracks
 
@@ -153,3 +154,20 @@ def straight_scenarios(num: int = 3) -> list[Scenario]:
             )
         )
     return out
+
+
+class ConstantVelocityModule(torch.nn.Module):
+    """Stand-in with the model's call signature: ``model(GraphBatch) -> ModelOutput``."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, batch):
+        from sparmodel.model import ModelOutput
+
+        v = batch.agent_history[:, -1, 2:4]  # [Na, 2] agent frame
+        t = torch.arange(1, 81, dtype=torch.float32) * 0.1
+        traj = (v[:, None, :] * t[None, :, None])[:, None].repeat(1, 6, 1, 1) + self.w
+        logits = torch.tensor([2.0, 0, 0, 0, 0, 0]).repeat(v.shape[0], 1)
+        return ModelOutput(trajectories=traj, scores=logits)

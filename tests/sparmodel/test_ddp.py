@@ -15,6 +15,9 @@ from sparmodel.model import SparSceneModel
 from sparmodel.train import make_optimizer, train_step
 
 CFG = ModelConfig.preset("tiny", mode_scores=True)
+# Adam's first step is lr * g / (|g| + eps): for near-zero gradients it amplifies the float32
+# summation-order noise between the two reductions, bounded by lr; 1e-4 keeps that under 1e-6
+LR = 1e-4
 
 
 def _graphs():
@@ -29,7 +32,7 @@ def _worker(rank: int, init: str, out: str) -> None:
         torch.manual_seed(0)
         model = SparSceneModel(CFG)
         ddp = torch.nn.parallel.DistributedDataParallel(model)
-        opt = make_optimizer(ddp, lr=1e-3)
+        opt = make_optimizer(ddp, lr=LR)
         graphs = _graphs()
         batch = collate_scenes(graphs[:1] if rank == 0 else graphs[1:])
         stats = train_step(ddp, batch, opt, grad_clip=0.5)
@@ -49,7 +52,7 @@ def test_two_rank_step_equals_single_process_union(tmp_path):
     torch.manual_seed(0)
     model = SparSceneModel(CFG)
     initial = {k: v.clone() for k, v in model.state_dict().items()}
-    opt = make_optimizer(model, lr=1e-3)
+    opt = make_optimizer(model, lr=LR)
     stats = train_step(model, collate_scenes(_graphs()), opt, grad_clip=0.5)
     assert abs(stats.loss - ddp_result["loss"]) < 1e-6 * max(1.0, stats.loss)
     for n, p in model.named_parameters():  # all-reduced (clipped) gradients agree

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import typer
-from eval_helpers import graph_from_scenario, straight_scenarios
+from eval_helpers import ConstantVelocityModule, graph_from_scenario, straight_scenarios
 from sparmodel.baselines_cv import constant_velocity_scenario
 from sparmodel.evaluate import (
     MissingPredictionsError,
@@ -84,8 +84,6 @@ def test_cache_ground_truth_matches_scenarios_on_straight_motion() -> None:
 
 
 def test_evaluate_model_cache_and_exact_agree() -> None:
-    from test_predict import ConstantVelocityModule
-
     scns = straight_scenarios(3)
     graphs = [graph_from_scenario(s) for s in scns]
     model = ConstantVelocityModule()
@@ -190,3 +188,40 @@ def test_real_womd_sample_constant_velocity(womd_sample_path) -> None:
     assert m.num_objects == 3
     assert 0.0 <= m.average.min_fde < 50.0 and 0.0 <= m.average.miss_rate <= 1.0
     assert m.get("ALL", 8).min_fde >= m.get("ALL", 3).min_fde
+
+
+def test_cli_predict_refuses_submission_missing_required_objects(tmp_path, monkeypatch) -> None:
+    pytest.importorskip("sparmodel.model")
+    import dataclasses
+
+    import sparmodel.eval_commands as ec
+    import torch
+    from sparmodel.checkpoint import save_checkpoint
+    from sparmodel.config import ModelConfig
+    from sparmodel.model import SparSceneModel
+
+    scns = straight_scenarios(1)
+    graphs = [graph_from_scenario(s) for s in scns]
+    # the dataset also asks for the parked vehicle (track 3, id 9), which the cache does not flag
+    wider = [
+        dataclasses.replace(
+            scns[0],
+            tracks_to_predict=np.array([0, 1, 2, 3], np.int32),
+            tracks_to_predict_difficulty=np.zeros(4, np.int8),
+        )
+    ]
+    monkeypatch.setattr(ec, "_open_graphs", lambda cache: graphs)
+    app = _app(monkeypatch, wider)
+    cfg = ModelConfig.preset("tiny")
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(tmp_path / "m.pt", SparSceneModel(cfg), cfg, include_rng=False)
+    res = CliRunner().invoke(
+        app,
+        ["predict", str(ckpt), "--cache", str(tmp_path), "--out", str(tmp_path / "p.parquet"),
+         "--submission", str(tmp_path / "s.bin"), "--data", str(tmp_path),
+         "--account-name", "a@b.c", "--method-name", "m", "--author", "X", "--affiliation", "L",
+         "--num-model-parameters", "12K"],
+    )  # fmt: skip
+    assert res.exit_code == 1
+    assert "('scn000', 9)" in res.output
+    assert not (tmp_path / "s.bin").exists()

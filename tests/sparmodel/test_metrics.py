@@ -347,3 +347,45 @@ def test_rich_table_renders() -> None:
     con.print(m.table())
     text = con.export_text()
     assert "VEHICLE" in text and "AVERAGE" in text and "minFDE" in text
+
+
+def test_metrics_invariant_under_rigid_motion_and_mode_permutation_of_extras() -> None:
+    rng = np.random.default_rng(3)
+    n = 12
+    st = np.stack(
+        [straight_states(*rng.uniform(-30, 30, 2), rng.uniform(-np.pi, np.pi),
+                         rng.uniform(0, 15)) for _ in range(n)]
+    )  # fmt: skip
+    st[..., 2] += rng.normal(0, 0.2, st[..., 2].shape)  # headings not exactly along the motion
+    st[:, :, 5] = rng.random((n, T)) > 0.1
+    st[:, CUR, 5] = 1
+    size = rng.uniform(1, 5, (n, 2))
+    pred = exact_pred(st, 6) + rng.normal(0, 2.0, (n, 6, 16, 2))
+    scores = rng.random((n, 6))
+    types = rng.integers(1, 4, n)
+    targets = np.arange(8)
+    base = object_metrics(pred[:8], scores[:8], gt_of(st, types=types, size=size), targets)
+
+    ang, shift = 1.1, np.array([5000.0, -3000.0])
+    c, s = np.cos(ang), np.sin(ang)
+    rot = np.array([[c, -s], [s, c]])
+    st2 = st.copy()
+    st2[..., 0:2] = st[..., 0:2] @ rot.T + shift
+    st2[..., 3:5] = st[..., 3:5] @ rot.T
+    st2[..., 2] = st[..., 2] + ang
+    pred2 = pred @ rot.T + shift
+    moved = object_metrics(pred2[:8], scores[:8], gt_of(st2, types=types, size=size), targets)
+    for name in ("min_ade", "min_fde", "miss", "overlap"):
+        np.testing.assert_allclose(
+            getattr(moved, name), getattr(base, name), atol=1e-6, err_msg=name
+        )
+    assert np.array_equal(moved.true_positive, base.true_positive)
+    assert np.array_equal(moved.trajectory_type, base.trajectory_type)
+    # minADE/minFDE/MR do not depend on the order of the six modes
+    perm = rng.permutation(6)
+    shuffled = object_metrics(
+        pred[:8, perm], scores[:8, perm], gt_of(st, types=types, size=size), targets
+    )
+    for name in ("min_ade", "min_fde", "miss", "overlap"):
+        np.testing.assert_allclose(getattr(shuffled, name), getattr(base, name), err_msg=name)
+    assert (base.min_fde[~np.isnan(base.min_fde)] >= 0).all()

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import numpy as np
 import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from eval_helpers import graph_from_scenario, straight_scenarios
+from eval_helpers import ConstantVelocityModule, graph_from_scenario, straight_scenarios
 from sparmodel.predictions import (
     STEPS_2HZ,
     STEPS_10HZ,
@@ -60,6 +63,10 @@ def test_parquet_roundtrip_and_polars(tmp_path) -> None:
     again = read_predictions(tmp_path / "shuffled.parquet")
     np.testing.assert_array_equal(again.trajectories, back.trajectories)
     assert not list(tmp_path.glob(".*.tmp"))
+    # the usual permissions (mkstemp's 0600 is not kept)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
 
 
 def test_to_2hz_selects_steps_15_to_90() -> None:
@@ -108,23 +115,6 @@ def test_predictions_from_graph_keeps_tracks_to_predict_in_global_frame() -> Non
     xy = scn.tracks.xy()[:3, 11:]
     np.testing.assert_allclose(p.trajectories[:, 0], xy, atol=1e-3)
     assert predictions_from_graph(g, out, None, only_to_predict=False).num_objects == na
-
-
-class ConstantVelocityModule(torch.nn.Module):
-    """Stand-in with the model's call signature: ``model(GraphBatch) -> ModelOutput``."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.w = torch.nn.Parameter(torch.zeros(()))
-
-    def forward(self, batch):
-        from sparmodel.model import ModelOutput
-
-        v = batch.agent_history[:, -1, 2:4]  # [Na, 2] agent frame
-        t = torch.arange(1, 81, dtype=torch.float32) * 0.1
-        traj = (v[:, None, :] * t[None, :, None])[:, None].repeat(1, 6, 1, 1) + self.w
-        logits = torch.tensor([2.0, 0, 0, 0, 0, 0]).repeat(v.shape[0], 1)
-        return ModelOutput(trajectories=traj, scores=logits)
 
 
 def test_predict_cache_with_stand_in_model(tmp_path) -> None:

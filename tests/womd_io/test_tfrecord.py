@@ -8,7 +8,6 @@ from pathlib import Path
 
 import crc32c
 import pytest
-
 from womd_io.tfrecord import (
     RecordError,
     count_records,

@@ -119,9 +119,7 @@ def build_agents(scn: Scenario, history_steps: int = 11, future_steps: int = 80)
     gx, gy = rot(fx - x0[:, None], fy - y0[:, None])
     future = np.stack([np.where(fv, gx, 0.0), np.where(fv, gy, 0.0)], axis=-1).astype(np.float32)
 
-    visible = (
-        tr.valid[keep, cur].astype(bool) if tr.num_tracks else np.zeros(0, dtype=bool)
-    )
+    visible = tr.valid[keep, cur].astype(bool) if tr.num_tracks else np.zeros(0, dtype=bool)
     ttp = np.asarray(scn.tracks_to_predict, dtype=np.int64)
     to_predict = np.isin(keep, ttp)
     is_sdc = keep == int(scn.sdc_track_index)

@@ -92,7 +92,8 @@ _BOOL_FIELDS = {
 
 def _tails(cfg: GraphConfig) -> dict[str, tuple[int, ...]]:
     """Trailing shape of every column (the leading dimension is the node/edge count)."""
-    t = {f"agent.{k}": () for k in _AGENT_TYPES} | {f"lane.{k}": () for k in _LANE_TYPES}
+    t: dict[str, tuple[int, ...]] = {f"agent.{k}": () for k in _AGENT_TYPES}
+    t |= {f"lane.{k}": () for k in _LANE_TYPES}
     t |= {
         "agent.history": (cfg.history_steps, 7),
         "agent.static": (3,),
@@ -115,9 +116,13 @@ def cache_schema(cfg: GraphConfig) -> pa.Schema:
         pa.field("num_lanes", pa.int32(), nullable=False),
     ]
     for prefix, types in (("agent", _AGENT_TYPES), ("lane", _LANE_TYPES)):
-        cols += [pa.field(f"{prefix}.{k}", pa.list_(t), nullable=False) for k, (t, _) in types.items()]
+        cols += [
+            pa.field(f"{prefix}.{k}", pa.list_(t), nullable=False) for k, (t, _) in types.items()
+        ]
     for rel in RELATIONS:
-        cols += [pa.field(f"{rel}.{k}", pa.list_(t), nullable=False) for k, (t, _) in _REL_TYPES.items()]
+        cols += [
+            pa.field(f"{rel}.{k}", pa.list_(t), nullable=False) for k, (t, _) in _REL_TYPES.items()
+        ]
     meta = {
         "format": FORMAT_NAME,
         "schema_version": str(SCHEMA_VERSION),
@@ -297,9 +302,7 @@ def _source_fingerprint(root: Path, s: Source, with_hash: bool = False) -> dict[
     return {
         "name": s.name,
         "kind": s.kind,
-        "files": {
-            str(f.relative_to(root)): file_fingerprint(f, with_hash) for f in s.files
-        },
+        "files": {str(f.relative_to(root)): file_fingerprint(f, with_hash) for f in s.files},
     }
 
 
@@ -620,7 +623,9 @@ def open_cache(
             "build a cache for it with `scenegraph build`"
         )
     given = Path(source).resolve() if source is not None else None
-    inp = given if given is not None else Path(manifest.get("source_input", manifest["source_root"]))
+    inp = (
+        given if given is not None else Path(manifest.get("source_input", manifest["source_root"]))
+    )
     sidecars = []
     for k, fname in enumerate(manifest["shards"]):
         side_path = cache / Path(fname).with_suffix(".json")

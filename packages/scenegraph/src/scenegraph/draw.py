@@ -17,7 +17,6 @@ lane nodes' resampled points, so cut lanes show the piece that is connected.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -28,6 +27,7 @@ from womd_io.scenario import MapFeatureKind, RoadLineType, Scenario
 
 from scenegraph.baselines import build_distance_graph, lane_points_global
 from scenegraph.graph import SceneGraph
+from scenegraph.stats import save_figure
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -300,17 +300,4 @@ def draw_scene(
                  fontsize=12)  # fmt: skip
     _draw_panel(ax1, scenario, graph, k, graph_label, view)
     _draw_panel(ax2, scenario, baseline, k, baseline_label or "baseline", view)
-    return _save_png(fig, Path(out), dpi)
-
-
-def _save_png(fig: Any, path: Path, dpi: int) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return save_figure(fig, out, dpi)

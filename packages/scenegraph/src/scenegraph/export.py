@@ -29,9 +29,7 @@ if TYPE_CHECKING:  # pragma: no cover
 _LONG_FIELDS = {"object_type", "lane_type", "signal_state", "object_id", "feature_id"}
 
 
-def to_scipy(
-    g: SceneGraph, values: Literal["ones", "kind"] = "ones"
-) -> dict[str, sp.csr_array]:
+def to_scipy(g: SceneGraph, values: Literal["ones", "kind"] = "ones") -> dict[str, sp.csr_array]:
     """Every relation as ``csr_array`` ``[N_dst, N_src]``; data is 1 or the edge kind code."""
     sizes = {"agent": g.agents.num_nodes, "lane": g.lanes.num_nodes}
     out: dict[str, sp.csr_array] = {}
@@ -80,7 +78,12 @@ def to_networkx(g: SceneGraph) -> nx.MultiDiGraph:
     for name, r in g.relations.items():
         src, dst = r.edge_index()
         out.add_edges_from(
-            ((r.src, int(s)), (r.dst, int(d)), name, {"kind": int(k), "attr": tuple(map(float, at))})
+            (
+                (r.src, int(s)),
+                (r.dst, int(d)),
+                name,
+                {"kind": int(k), "attr": tuple(map(float, at))},
+            )
             for s, d, k, at in zip(src, dst, r.kind, r.attr, strict=True)
         )
     return out

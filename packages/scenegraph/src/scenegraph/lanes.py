@@ -175,9 +175,9 @@ def build_pieces(
         num_nodes, num_points, 2
     )
     d = pts[:, 1] - pts[:, 0] if num_nodes else np.zeros((0, 2))
-    heading = np.where(
-        np.hypot(d[:, 0], d[:, 1]) > 0, np.arctan2(d[:, 1], d[:, 0]), 0.0
-    ).astype(np.float64)
+    heading = np.where(np.hypot(d[:, 0], d[:, 1]) > 0, np.arctan2(d[:, 1], d[:, 0]), 0.0).astype(
+        np.float64
+    )
     origin = pts[:, 0] if num_nodes else np.zeros((0, 2))
     pose = np.concatenate([origin, heading[:, None]], axis=1)
     local = to_frame(pts, pose).astype(np.float32)

@@ -38,9 +38,7 @@ def _binarize(m: sp.csr_array) -> sp.csr_array:
     return m
 
 
-def reach_matrix(
-    f_adj: sp.csr_array, o_adj: sp.csr_array, strategy: str
-) -> sp.csr_array:
+def reach_matrix(f_adj: sp.csr_array, o_adj: sp.csr_array, strategy: str) -> sp.csr_array:
     """``[Nl, Nl]`` 0/1 ``int32`` matrix, row ``l`` = ``reach(l)`` for ``strategy``."""
     n = f_adj.shape[0]
     eye = sp.eye_array(n, dtype=np.int32, format="csr")

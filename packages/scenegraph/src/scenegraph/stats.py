@@ -408,6 +408,10 @@ class EdgeStats:
             ax.bar(x + (k - 2) * width, vals, width, label=name, color=style["color"])
         if extra:
             ax.axvline(len(idx) - 0.5, color="#555555", lw=0.8, ls=":")
+        shown = mean[rows][:, [col[n] for n in RELATION_NAMES]]
+        positive = shown[np.isfinite(shown) & (shown > 0)]
+        if positive.size:  # bars of a log axis grow from the bottom: leave room below
+            ax.set_ylim(bottom=max(0.5, float(positive.min()) / 2.0))
         ax.set_xticks(x)
         ax.set_xticklabels(labels, fontsize=8)
         ax.set_ylabel("mean edges per scene")
@@ -455,17 +459,30 @@ def _no_data(ax: Any, text: str) -> None:
     ax.set_axis_off()
 
 
-def _save(fig: Any, path: Path, dpi: int) -> Path:
+def _publish(tmp: str, path: Path) -> None:
+    """Give the temporary file the usual permissions (``mkstemp`` makes it 0600), rename it."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
+    os.replace(tmp, path)
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int) -> Path:
+    """``fig.savefig`` as PNG to ``path`` atomically (temporary name, then rename)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+_save = save_figure
 
 
 def _atomic_write(path: Path, text: str) -> Path:
@@ -474,7 +491,7 @@ def _atomic_write(path: Path, text: str) -> Path:
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
-        os.replace(tmp, path)
+        _publish(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

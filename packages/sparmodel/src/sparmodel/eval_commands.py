@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Optional  # noqa: UP035
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -92,20 +93,20 @@ def _emit(metrics: Any, json_out: Path | None, title: str) -> None:
 
 
 def evaluate_cmd(
-    checkpoint: Optional[Path] = typer.Argument(  # noqa: UP045
+    checkpoint: Path | None = typer.Argument(
         None, help="model checkpoint (omit with --predictions or --baseline)"
     ),
-    cache: Optional[Path] = typer.Option(None, "--cache", help="graph cache dir"),  # noqa: UP045
-    predictions: Optional[Path] = typer.Option(  # noqa: UP045
+    cache: Path | None = typer.Option(None, "--cache", help="graph cache dir"),
+    predictions: Path | None = typer.Option(
         None, "--predictions", help="predictions .parquet or submission .bin to score"
     ),
-    data: Optional[Path] = typer.Option(  # noqa: UP045
+    data: Path | None = typer.Option(
         None, "--data", help="Parquet dataset dir/file or .tfrecord with ground truth"
     ),
-    baseline: Optional[str] = typer.Option(  # noqa: UP045
+    baseline: str | None = typer.Option(
         None, "--baseline", help="score a baseline instead of a model: 'cv' (constant velocity)"
     ),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="also write metrics JSON"),  # noqa: UP045
+    json_out: Path | None = typer.Option(None, "--json", help="also write metrics JSON"),
     batch_size: int = typer.Option(8, "--batch-size", min=1, help="scenes per forward pass"),
     device: str = typer.Option("cpu", "--device", help="torch device for the model"),
     allow_missing: bool = typer.Option(
@@ -169,15 +170,15 @@ def predict_cmd(
     checkpoint: Path = typer.Argument(..., help="model checkpoint"),
     cache: Path = typer.Option(..., "--cache", help="graph cache dir"),
     out: Path = typer.Option(..., "--out", help="predictions Parquet file to write"),
-    submission: Optional[Path] = typer.Option(  # noqa: UP045
+    submission: Path | None = typer.Option(
         None, "--submission", help="also write the MotionChallengeSubmission binary proto"
     ),
-    data: Optional[Path] = typer.Option(  # noqa: UP045
+    data: Path | None = typer.Option(
         None, "--data", help="take the required tracks_to_predict from this dataset instead"
     ),
     account_name: str = typer.Option("", "--account-name", help="waymo.com/open account email"),
     method_name: str = typer.Option("", "--method-name", help="unique_method_name"),
-    authors: Optional[list[str]] = typer.Option(None, "--author", help="repeat per author"),  # noqa: UP045
+    authors: list[str] | None = typer.Option(None, "--author", help="repeat per author"),
     affiliation: str = typer.Option("", "--affiliation"),
     description: str = typer.Option("", "--description"),
     method_link: str = typer.Option("", "--method-link"),
@@ -186,7 +187,7 @@ def predict_cmd(
     uses_public_model_pretraining: bool = typer.Option(
         False, "--uses-public-model-pretraining/--no-public-model-pretraining"
     ),
-    public_model_names: Optional[list[str]] = typer.Option(None, "--public-model-name"),  # noqa: UP045
+    public_model_names: list[str] | None = typer.Option(None, "--public-model-name"),
     num_model_parameters: str = typer.Option(
         "", "--num-model-parameters", help="e.g. 3200K; default: counted from the model"
     ),

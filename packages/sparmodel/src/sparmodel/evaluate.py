@@ -186,7 +186,9 @@ def _forward_fill(values: F64, known: npt.NDArray[np.bool_]) -> F64:
     return np.take_along_axis(values, idx, axis=1)
 
 
-def ground_truth_from_graph(graph: SceneGraph, current: int = 10) -> tuple[GroundTruth, F64]:
+def ground_truth_from_graph(
+    graph: SceneGraph, current: int = 10
+) -> tuple[GroundTruth, npt.NDArray[np.int64]]:
     """Approximate ground truth of a (collated) graph's agents (see the module docstring).
 
     Returns the :class:`GroundTruth` (one track per agent, scene = ``agent_scene``) and the

@@ -285,6 +285,11 @@ class GroundTruth:
         for i, scn in enumerate(scenarios):
             tr = scn.tracks
             n = tr.num_tracks
+            if parts and tr.num_steps != parts[0].num_steps:
+                raise ValueError(
+                    f"scenario {scn.scenario_id} has {tr.num_steps} steps, "
+                    f"{scenarios[0].scenario_id} has {parts[0].num_steps}"
+                )
             parts.append(
                 GroundTruth(
                     xy=tr.xy(),
@@ -730,8 +735,9 @@ class MotionMetrics:
         from rich.table import Table
 
         tab = Table(title=title)
-        for col in ("type", "horizon", "objects", "minADE", "minFDE", "MR", "OR", "mAP"):
-            tab.add_column(col, justify="right" if col != "type" else "left")
+        tab.add_column("type", justify="left", no_wrap=True, min_width=10)
+        for col in ("horizon", "objects", "minADE", "minFDE", "MR", "OR", "mAP"):
+            tab.add_column(col, justify="right", no_wrap=True)
 
         def fmt(v: float) -> str:
             return "-" if math.isnan(v) else f"{v:.4f}"

@@ -376,9 +376,9 @@ def plot_scene_predictions(
         hv = tr.valid[r, : cur + 1]
         hist = xy[r, : cur + 1][hv]
         col = TYPE_COLORS.get(int(tr.object_type[r]), "#7f7f7f")
-        ax.plot(hist[:, 0], hist[:, 1], color=col, lw=2.2, zorder=5)
+        ax.plot(hist[:, 0], hist[:, 1], color=col, lw=2.6, zorder=8)
         if len(hist):
-            ax.scatter(hist[-1:, 0], hist[-1:, 1], s=40, color=col, edgecolor="k", zorder=6)
+            ax.scatter(hist[-1:, 0], hist[-1:, 1], s=40, color=col, edgecolor="k", zorder=9)
             pts.append(hist)
         if tr.num_steps > cur + 1:
             fv = tr.valid[r, cur + 1 :]
@@ -426,21 +426,31 @@ def plot_scene_predictions(
     return save_figure(fig, path)
 
 
-def pick_scenes(
-    scenarios: Sequence[Scenario], preds: Predictions, count: int
-) -> list[int]:
+def pick_scenes(scenarios: Sequence[Scenario], preds: Predictions, count: int) -> list[int]:
     """Indices of up to ``count`` scenarios that have predictions, preferring scenes whose
-    predicted objects move the most (the pictures then show something)."""
+    predicted objects travel the farthest in the ground truth (the pictures then show turns,
+    stops and overtakes rather than parked cars); scenes without futures rank by the
+    predictions' own travel."""
     by = preds.by_scenario()
     scored = []
     for i, s in enumerate(scenarios):
         idx = by.get(s.scenario_id)
         if idx is None or len(idx) == 0:
             continue
-        t = preds.trajectories[idx]
-        travel = float(np.linalg.norm(t[:, :, -1] - t[:, :, 0], axis=-1).mean())
+        tr = s.tracks
+        rows = _track_rows(s, preds.object_id[idx])
+        cur = s.current_time_index
+        travel: float | None = None
+        if tr.num_steps > cur + 1:
+            xy = tr.xy()[rows]
+            ok = tr.valid[rows, cur] & tr.valid[rows, -1]
+            if ok.any():
+                travel = float(np.linalg.norm(xy[ok, -1] - xy[ok, cur], axis=-1).mean())
+        if travel is None:
+            t = preds.trajectories[idx]
+            travel = float(np.linalg.norm(t[:, :, -1] - t[:, :, 0], axis=-1).mean())
         scored.append((travel, i))
-    scored.sort(reverse=True)
+    scored.sort(key=lambda x: (-x[0], x[1]))
     return [i for _, i in scored[:count]]
 
 

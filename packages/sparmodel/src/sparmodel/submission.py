@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sparmodel.predictions import STEPS_2HZ, Predictions
+from sparmodel.predictions import STEPS_2HZ, Predictions, publish_file
 from sparmodel.proto import motion_submission_pb2 as pb
 
 MAX_TRAJECTORIES = 6
@@ -211,7 +211,7 @@ def write_submission(
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        os.replace(tmp, path)
+        publish_file(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

@@ -27,24 +27,34 @@ app = typer.Typer(
     )
 )
 def convert(
-    src: list[Path] = typer.Argument(..., help="TFRecord shards (plain or gzip) of WOMD Scenario protos."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; reruns resume)."),
-    workers: int = typer.Option(1, "--workers", "-w", min=1, help="Shards converted in parallel (processes)."),
-    on_error: str = typer.Option(
-        "fail", "--on-error", help="fail: stop at the first bad record; skip: skip it and list it in the manifest."
+    src: list[Path] = typer.Argument(
+        ..., help="TFRecord shards (plain or gzip) of WOMD Scenario protos."
     ),
-    batch_size: int = typer.Option(64, "--batch-size", min=1, help="Scenarios per Parquet row group."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; reruns resume)."),
+    workers: int = typer.Option(
+        1, "--workers", "-w", min=1, help="Shards converted in parallel (processes)."
+    ),
+    on_error: str = typer.Option(
+        "fail",
+        "--on-error",
+        help="fail: stop at the first bad record; skip: skip it and list it in the manifest.",
+    ),
+    batch_size: int = typer.Option(
+        64, "--batch-size", min=1, help="Scenarios per Parquet row group."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Convert TFRecord shards to Parquet tables (scenarios, tracks, map_features, signal_states).
 
     Exit code 0: everything converted; 1: a shard failed; 2: finished with skipped records.
     """
+    from womd_io.convert import OnError
     from womd_io.convert import convert as run_convert
 
     if on_error not in ("fail", "skip"):
         raise typer.BadParameter("must be 'fail' or 'skip'", param_hint="--on-error")
-    report = run_convert(src, out, workers=workers, on_error=on_error, batch_size=batch_size, progress=progress)  # type: ignore[arg-type]
+    mode: OnError = "skip" if on_error == "skip" else "fail"
+    report = run_convert(src, out, workers=workers, on_error=mode, batch_size=batch_size, progress=progress)
     done = [s for s in report.shards if s.status == "done"]
     cached = [s for s in report.shards if s.status == "cached"]
     failed = [s for s in report.shards if s.status == "failed"]
@@ -87,7 +97,9 @@ def _parquet_info(path: Path) -> dict[str, Any]:
     }
     for files in shards:
         info["bytes"] += sum(os.path.getsize(f) for f in files.values())
-        sc = pq.read_table(files["scenarios"], columns=["num_steps", "num_tracks", "num_signal_states"])
+        sc = pq.read_table(
+            files["scenarios"], columns=["num_steps", "num_tracks", "num_signal_states"]
+        )
         info["scenarios"] += sc.num_rows
         info["tracks"] += int(pc.sum(sc["num_tracks"]).as_py() or 0)
         info["signal_states"] += int(pc.sum(sc["num_signal_states"]).as_py() or 0)
@@ -139,9 +151,13 @@ def _named(counter: Counter[int], enum: type) -> dict[str, int]:
     return out
 
 
-@app.command(epilog="Example: womd-io info parquet/train   (or a .tfrecord file, or one .parquet file)")
+@app.command(
+    epilog="Example: womd-io info parquet/train   (or a .tfrecord file, or one .parquet file)"
+)
 def info(
-    path: Path = typer.Argument(..., help="A converted Parquet folder or file, or a TFRecord file."),
+    path: Path = typer.Argument(
+        ..., help="A converted Parquet folder or file, or a TFRecord file."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
 ) -> None:
     """Counts: scenarios, tracks by type, map features by kind, signal states, steps, bytes."""
@@ -163,7 +179,9 @@ def info(
     if as_json:
         typer.echo(json.dumps(data, indent=1))
         return
-    typer.echo(f"{data['path']} ({data['format']}, {data['shards']} shard(s), {data['bytes']:,} bytes)")
+    typer.echo(
+        f"{data['path']} ({data['format']}, {data['shards']} shard(s), {data['bytes']:,} bytes)"
+    )
     typer.echo(f"scenarios:      {data['scenarios']}  (steps per scenario: {data['steps']})")
     by_type = ", ".join(f"{k} {v}" for k, v in data["tracks_by_type"].items())
     typer.echo(f"tracks:         {data['tracks']}  ({by_type})")

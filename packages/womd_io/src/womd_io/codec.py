@@ -25,6 +25,7 @@ WOMD wire format, ``waymo_open_dataset/protos/{scenario,map}.proto``).
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from google.protobuf.message import DecodeError as _PbDecodeError
@@ -100,7 +101,7 @@ _POINTS_FIELD = {
     MapFeatureKind.SPEED_BUMP: 1,
     MapFeatureKind.DRIVEWAY: 1,
 }
-_SUB_CLASS = {
+_SUB_CLASS: dict[MapFeatureKind, Any] = {
     MapFeatureKind.LANE: map_pb2.LaneCenter,
     MapFeatureKind.ROAD_LINE: map_pb2.RoadLine,
     MapFeatureKind.ROAD_EDGE: map_pb2.RoadEdge,
@@ -136,9 +137,7 @@ def default_presence(valid: np.ndarray, *fields: np.ndarray) -> np.ndarray:
 def _tracks_presence(tr: Tracks) -> np.ndarray:
     if tr.present is not None:
         return tr.present
-    return default_presence(
-        tr.valid, *(getattr(tr, n) for n in STATE_FIELDS if n != "valid")
-    )
+    return default_presence(tr.valid, *(getattr(tr, n) for n in STATE_FIELDS if n != "valid"))
 
 
 def _boundary_from_proto(b: map_pb2.BoundarySegment) -> BoundarySegment:
@@ -166,7 +165,9 @@ def _points_array(points: object) -> np.ndarray:
     return np.array(pts, np.float64).reshape(len(pts), 3)
 
 
-def _feature_from_sub(fid: int, kind: MapFeatureKind, sub: object, points: np.ndarray) -> MapFeature:
+def _feature_from_sub(
+    fid: int, kind: MapFeatureKind, sub: object, points: np.ndarray
+) -> MapFeature:
     """A MapFeature from its kind's sub-message (points given separately)."""
     if kind == MapFeatureKind.LANE:
         lane: map_pb2.LaneCenter = sub  # type: ignore[assignment]
@@ -188,7 +189,10 @@ def _feature_from_sub(fid: int, kind: MapFeatureKind, sub: object, points: np.nd
         return MapFeature(id=fid, kind=kind, points=points, line_type=sub.type)  # type: ignore[attr-defined]
     if kind == MapFeatureKind.STOP_SIGN:
         return MapFeature(
-            id=fid, kind=kind, points=points, controlled_lanes=tuple(sub.lane)  # type: ignore[attr-defined]
+            id=fid,
+            kind=kind,
+            points=points,
+            controlled_lanes=tuple(sub.lane),  # type: ignore[attr-defined]
         )
     return MapFeature(id=fid, kind=kind, points=points)
 
@@ -222,8 +226,8 @@ def scenario_from_proto(msg: scenario_pb2.Scenario) -> Scenario:
                 f"scenario {sid}: track {i} (id {tr.id}) has {len(tr.states)} states "
                 f"but the scenario has {t} timestamps"
             )
-    f64 = {k: np.zeros((n, t), np.float64) for k in _F64_STATE}
-    f32 = {k: np.zeros((n, t), np.float32) for k in _F32_STATE}
+    f64: dict[str, Any] = {k: np.zeros((n, t), np.float64) for k in _F64_STATE}
+    f32: dict[str, Any] = {k: np.zeros((n, t), np.float32) for k in _F32_STATE}
     valid = np.zeros((n, t), bool)
     present = np.zeros((n, t), np.uint16)
     num = {fd.name: fd.number for fd in scenario_pb2.ObjectState.DESCRIPTOR.fields}
@@ -317,7 +321,10 @@ def _fill_map_feature(dst: map_pb2.MapFeature, f: MapFeature) -> None:
         _set_points(sub.polyline, f.points)
         sub.entry_lanes.extend(f.entry_lanes)
         sub.exit_lanes.extend(f.exit_lanes)
-        for src, tgt in ((f.left_neighbors, sub.left_neighbors), (f.right_neighbors, sub.right_neighbors)):
+        for src, tgt in (
+            (f.left_neighbors, sub.left_neighbors),
+            (f.right_neighbors, sub.right_neighbors),
+        ):
             for nb in src:
                 d = tgt.add()
                 d.feature_id = nb.feature_id
@@ -327,7 +334,10 @@ def _fill_map_feature(dst: map_pb2.MapFeature, f: MapFeature) -> None:
                 d.neighbor_end_index = nb.neighbor_end_index
                 for b in nb.boundaries:
                     _set_boundary(d.boundaries.add(), b)
-        for bsrc, btgt in ((f.left_boundaries, sub.left_boundaries), (f.right_boundaries, sub.right_boundaries)):
+        for bsrc, btgt in (
+            (f.left_boundaries, sub.left_boundaries),
+            (f.right_boundaries, sub.right_boundaries),
+        ):
             for b in bsrc:
                 _set_boundary(btgt.add(), b)
     elif f.kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
@@ -368,7 +378,11 @@ def scenario_to_proto(scn: Scenario) -> scenario_pb2.Scenario:
     for _ in range(scn.num_dynamic_map_states):
         msg.dynamic_map_states.add()
     for step, lane, state, (x, y, z) in zip(
-        ss.step.tolist(), ss.lane_id.tolist(), ss.state.tolist(), ss.stop_point.tolist(), strict=True
+        ss.step.tolist(),
+        ss.lane_id.tolist(),
+        ss.state.tolist(),
+        ss.stop_point.tolist(),
+        strict=True,
     ):
         ls = msg.dynamic_map_states[step].lane_states.add()
         ls.lane = lane
@@ -377,10 +391,11 @@ def scenario_to_proto(scn: Scenario) -> scenario_pb2.Scenario:
     for f in scn.map_features:
         _fill_map_feature(msg.map_features.add(), f)
     msg.objects_of_interest.extend(scn.objects_of_interest.tolist())
-    for k, d in zip(scn.tracks_to_predict.tolist(), scn.tracks_to_predict_difficulty.tolist(), strict=True):
+    for k, d in zip(
+        scn.tracks_to_predict.tolist(), scn.tracks_to_predict_difficulty.tolist(), strict=True
+    ):
         msg.tracks_to_predict.add(track_index=k, difficulty=d)  # type: ignore[arg-type]
     return msg
-
 
 
 # --------------------------------------------------------------------------------------
@@ -442,9 +457,15 @@ def _fields(b: bytes, p: int, e: int) -> list[tuple[int, int, int, int]]:
 
 
 def _signed(v: int, bits: int = 64) -> int:
-    """Two's complement reinterpretation of a varint as int32/int64."""
-    if v >= 1 << (bits - 1):
-        v -= 1 << 64 if v >= 1 << 63 else 1 << bits
+    """A varint read as int32 / int64 (protobuf keeps the low ``bits`` bits, two's complement)."""
+    v &= (1 << bits) - 1
+    return v - (1 << bits) if v >= 1 << (bits - 1) else v
+
+
+def _enum(v: int, hi: int) -> int:
+    """A closed proto2 enum value in ``0..hi`` (others become unknown fields in upb: fall back)."""
+    if v > hi:
+        raise _Fallback("enum value out of range")
     return v
 
 
@@ -538,7 +559,11 @@ _POINT_TABLE = _fixed_table({1: _WT_I64, 2: _WT_I64, 3: _WT_I64})
 
 
 def _decode_fixed_records(
-    buf: np.ndarray, starts: np.ndarray, ends: np.ndarray, table: tuple[np.ndarray, np.ndarray], nf: int
+    buf: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    table: tuple[np.ndarray, np.ndarray],
+    nf: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Vectorized decode of many small messages whose fields are fixed64/fixed32/1-byte
     varints with 1-byte tags. Walks all records in lockstep, one field per iteration.
@@ -597,17 +622,24 @@ def _decode_fixed_records(
     return offsets, present
 
 
-def _gather(buf: np.ndarray, off: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-    """Values of a fixed-width field at byte offsets ``off`` (-1: absent -> 0)."""
+def _unaligned(buf: np.ndarray, dtype: str) -> np.ndarray:
+    """A view of ``buf`` as ``dtype`` values starting at every byte (stride 1, unaligned), so
+    that ``view[offsets]`` gathers fixed-width values at arbitrary byte offsets."""
     dt = np.dtype(dtype)
-    out = np.zeros(off.shape[0], dt.newbyteorder("="))
+    n = max(buf.shape[0] - dt.itemsize + 1, 0)
+    return np.ndarray(shape=(n,), dtype=dt, buffer=buf, offset=0, strides=(1,))
+
+
+def _gather(buf: np.ndarray, off: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Values of a fixed-width little-endian field at byte offsets ``off`` (-1: absent -> 0)."""
+    view = _unaligned(buf, dtype)
+    native = np.dtype(dtype).newbyteorder("=")
     m = off >= 0
     if m.all():
-        idx = off[:, None] + np.arange(dt.itemsize)
-        out = buf[idx].view(dt).reshape(-1).astype(dt.newbyteorder("="), copy=False)
-    elif m.any():
-        idx = off[m, None] + np.arange(dt.itemsize)
-        out[m] = buf[idx].view(dt).reshape(-1)
+        out = view[off].astype(native, copy=False)
+    else:
+        out = np.zeros(off.shape[0], native)
+        out[m] = view[off[m]]
     return out.reshape(shape)
 
 
@@ -618,13 +650,11 @@ def _decode_points(buf: np.ndarray, st: np.ndarray) -> np.ndarray:
     en = st + buf[st - 1].astype(np.int64)
     off, _ = _decode_fixed_records(buf, st, en, _POINT_TABLE, 4)
     if (off[1] >= 0).all() and (off[2] == off[1] + 9).all() and (off[3] == off[1] + 18).all():
-        # canonical x, y, z: one gather of the 24 value bytes of each point
-        idx = off[1][:, None] + _XYZ_BYTES
-        return buf[idx].view("<f8").astype(np.float64, copy=False)
+        # canonical x, y, z
+        view = _unaligned(buf, "<f8")
+        o = off[1]
+        return np.stack([view[o], view[o + 9], view[o + 18]], axis=1).astype(np.float64, copy=False)
     return np.stack([_gather(buf, off[k], "<f8", (st.shape[0],)) for k in (1, 2, 3)], axis=1)
-
-
-_XYZ_BYTES = np.concatenate([np.arange(8), np.arange(9, 17), np.arange(18, 26)])
 
 
 # --------------------------------------------------------------------------------------
@@ -726,20 +756,46 @@ def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
             ids[g] = _signed(v, 32)
         elif c == 0x10:
             v, q = _read_varint(b, q + 1)
-            types[g] = _signed(v, 32)
+            types[g] = _enum(v, 4)
         else:
             raise _Fallback("unexpected field in Track")
         return q
 
-    ta = np.array([a for a, _ in tracks], np.int64)
+    # leading id / type fields in Python, then the T state records of all tracks in lockstep
+    # (one numpy step per time step), then any trailing fields in Python
+    pos = np.zeros(n, np.int64)
     tz = np.array([z for _, z in tracks], np.int64)
-    grp, st = _scan_runs(b, buf, ta, tz, 0x1A, track_field, np.full(n, t, np.int64))
-    if grp.shape[0] != n * t:
-        raise _Fallback("track length differs from timestamps")
+    for g, (a, z) in enumerate(tracks):
+        q = a
+        while q < z and b[q] != 0x1A:
+            q = track_field(g, q)
+        pos[g] = q
+    starts = np.zeros((t, n), np.int64)
+    last = buf.shape[0] - 2
+    for k in range(t):
+        if (pos >= tz).any():
+            raise _Fallback("track has fewer states than timestamps")
+        pc = np.minimum(pos, last)
+        ln = buf[pc + 1]
+        if not ((buf[pc] == 0x1A) & (ln < 0x80)).all():
+            raise _Fallback("state records not contiguous or longer than 127 bytes")
+        starts[k] = pos + 2
+        pos = pos + 2 + ln
+    for g in range(n):
+        q, z = int(pos[g]), int(tz[g])
+        while q < z:
+            if b[q] == 0x1A:
+                raise _Fallback("track has more states than timestamps")
+            q = track_field(g, q)
+        if q != z:
+            raise _Fallback("track overrun")
+    st = starts.T.reshape(-1)
     en = st + buf[st - 1].astype(np.int64)
+    if n and (en > tz.repeat(t)).any():
+        raise _Fallback("state overruns its track")
     off, pres = _decode_fixed_records(buf, st, en, _STATE_TABLE, 12)
     shape = (n, t)
-    cols: dict[str, np.ndarray] = {}
+    cols: dict[str, Any] = {}
     for name in _F64_STATE:
         cols[name] = _gather(buf, off[STATE_FIELDS[name]], "<f8", shape)
     for name in _F32_STATE:
@@ -757,7 +813,7 @@ def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
     )
 
     # ---- dynamic map states: parsed by upb as one DynamicMap-like fragment per step
-    signals = _decode_signals(b, dms)
+    signals = _decode_signals(b, buf, dms)
 
     # ---- map features
     features = _decode_features(b, buf, feats)
@@ -772,7 +828,7 @@ def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
             if f == 1:
                 ti = _signed(v, 32)
             elif f == 2:
-                di = _signed(v, 32)
+                di = _enum(v, 2)
         k_idx.append(ti)
         k_diff.append(di)
     scn = Scenario(
@@ -802,29 +858,49 @@ def _packed_varints(b: bytes, a: int, z: int) -> list[tuple[int, int, int, int]]
     return out
 
 
-def _decode_signals(b: bytes, dms: list[tuple[int, int]]) -> SignalStates:
-    """Lane states of all steps, parsed by upb (about a thousand small messages)."""
-    steps: list[np.ndarray] = []
-    lanes: list[int] = []
-    states: list[int] = []
-    stops: list[tuple[float, float, float]] = []
-    for step, (a, z) in enumerate(dms):
-        msg = scenario_pb2.DynamicMapState.FromString(b[a:z])
-        ls_all = msg.lane_states
-        k = len(ls_all)
-        if not k:
-            continue
-        steps.append(np.full(k, step, np.int32))
-        for ls in ls_all:
-            lanes.append(ls.lane)
-            states.append(ls.state)
-            sp = ls.stop_point
-            stops.append((sp.x, sp.y, sp.z))
+def _decode_signals(b: bytes, buf: np.ndarray, dms: list[tuple[int, int]]) -> SignalStates:
+    """Lane states of all steps, vectorized: each ``TrafficSignalLaneState`` is expected in
+    the canonical layout ``08 <varint lane> 10 <state> 1a 1b <x y z point>``; anything else
+    sends the scene to the fallback."""
+    nd = len(dms)
+
+    def other(g: int, q: int) -> int:
+        raise _Fallback("unexpected field in DynamicMapState")
+
+    da = np.array([a for a, _ in dms], np.int64)
+    dz = np.array([z for _, z in dms], np.int64)
+    grp, st = _scan_runs(b, buf, da, dz, 0x0A, other) if nd else (np.zeros(0, np.int64),) * 2
+    r = st.shape[0]
+    if r == 0:
+        return SignalStates.empty()
+    en = st + buf[st - 1].astype(np.int64)
+    last = buf.shape[0] - 1
+    ok = buf[st] == 0x08
+    val = np.zeros(r, np.uint64)
+    vlen = np.zeros(r, np.int64)
+    cont = np.ones(r, bool)
+    for j in range(10):
+        byte = buf[np.minimum(st + 1 + j, last)]
+        val[cont] |= (byte[cont] & 0x7F).astype(np.uint64) << np.uint64(7 * j)
+        vlen += cont
+        cont &= byte >= 0x80
+    if cont.any():
+        raise _Fallback("lane id varint too long")
+    q = st + 1 + vlen
+    ok &= en - st == vlen + 32
+    qc = np.minimum(q, last - 30)
+    ok &= (buf[qc] == 0x10) & (buf[qc + 1] <= 8) & (buf[qc + 2] == 0x1A) & (buf[qc + 3] == 27)
+    ok &= (buf[qc + 4] == 0x09) & (buf[qc + 13] == 0x11) & (buf[qc + 22] == 0x19)
+    if not ok.all():
+        raise _Fallback("non-canonical lane state")
+    view = _unaligned(buf, "<f8")
+    o = q + 5
+    stop = np.stack([view[o], view[o + 9], view[o + 18]], axis=1).astype(np.float64, copy=False)
     return SignalStates(
-        step=np.concatenate(steps) if steps else np.zeros(0, np.int32),
-        lane_id=np.array(lanes, np.int64),
-        state=np.array(states, np.int8),
-        stop_point=np.array(stops, np.float64).reshape(len(stops), 3),
+        step=grp.astype(np.int32),
+        lane_id=val.view(np.int64),
+        state=buf[q + 1].astype(np.int8),
+        stop_point=stop,
     )
 
 
@@ -893,7 +969,9 @@ def _decode_features(b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]) ->
     for ptag in sorted({(f << 3) | _WT_LEN for f in pfield}):
         sel = np.array([((f << 3) | _WT_LEN) == ptag for f in pfield], bool)
         idx = np.flatnonzero(sel)
-        g, st = _scan_runs(b, buf, sa[idx], sz[idx], ptag, lambda g, q, idx=idx: rest_field(int(idx[g]), q))
+        g, st = _scan_runs(
+            b, buf, sa[idx], sz[idx], ptag, lambda g, q, idx=idx: rest_field(int(idx[g]), q)
+        )
         grp_parts.append(idx[g])
         st_parts.append(st)
     grp = np.concatenate(grp_parts) if grp_parts else np.zeros(0, np.int64)
@@ -939,17 +1017,27 @@ def _lane_columns(cb: _Builder, i: int, lane: map_pb2.LaneCenter) -> None:
         rows, bcount, brows = cb.nb_rows[side], cb.nb_bcount[side], cb.nb_brows[side]
         for n in nbs:
             rows.append(
-                (n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index, n.neighbor_end_index)
+                (
+                    n.feature_id,
+                    n.self_start_index,
+                    n.self_end_index,
+                    n.neighbor_start_index,
+                    n.neighbor_end_index,
+                )
             )
             bs = n.boundaries
             bcount.append(len(bs))
-            brows.extend((x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type) for x in bs)
+            brows.extend(
+                (x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type)
+                for x in bs
+            )
     for side, segs in ((0, lane.left_boundaries), (1, lane.right_boundaries)):
         k = len(segs)
         if k:
             cb.b_count[side][i] = k
             cb.b_rows[side].extend(
-                (x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type) for x in segs
+                (x.lane_start_index, x.lane_end_index, x.boundary_feature_id, x.boundary_type)
+                for x in segs
             )
 
 

@@ -50,7 +50,10 @@ class NeighborColumns:
 
     @staticmethod
     def build(
-        counts: Sequence[int], rows: list[tuple[int, ...]], bcounts: Sequence[int], brows: list[tuple[int, ...]]
+        counts: Sequence[int] | np.ndarray,
+        rows: list[tuple[int, ...]],
+        bcounts: Sequence[int] | np.ndarray,
+        brows: list[tuple[int, ...]],
     ) -> NeighborColumns:
         return NeighborColumns(
             offsets=offsets_of(counts),
@@ -65,7 +68,9 @@ class NeighborColumns:
             return ()
         bo = self.boundary_offsets
         return tuple(
-            LaneNeighbor(*r, boundaries=_boundaries(self.boundary_rows, int(bo[k]), int(bo[k + 1])))
+            LaneNeighbor(
+                r[0], r[1], r[2], r[3], r[4], _boundaries(self.boundary_rows, int(bo[k]), int(bo[k + 1]))
+            )
             for k, r in zip(range(a, z), self.rows[a:z].tolist(), strict=True)
         )
 
@@ -108,8 +113,16 @@ class MapColumns:
         sp = self.speed_limit_mph.tolist()
         it = self.interpolating.tolist()
         lnt = self.line_type.tolist()
-        eo, xo, co = self.entry_offsets.tolist(), self.exit_offsets.tolist(), self.controlled_offsets.tolist()
-        ev, xv, cv = self.entry_lanes.tolist(), self.exit_lanes.tolist(), self.controlled_lanes.tolist()
+        eo, xo, co = (
+            self.entry_offsets.tolist(),
+            self.exit_offsets.tolist(),
+            self.controlled_offsets.tolist(),
+        )
+        ev, xv, cv = (
+            self.entry_lanes.tolist(),
+            self.exit_lanes.tolist(),
+            self.controlled_lanes.tolist(),
+        )
         lbo, rbo = self.left_boundary_offsets.tolist(), self.right_boundary_offsets.tolist()
         for i in range(len(ids)):
             kind = MapFeatureKind(kinds[i])
@@ -156,17 +169,29 @@ class MapColumns:
                 b.nb_count[side][i] = len(nbs)
                 for n in nbs:
                     b.nb_rows[side].append(
-                        (n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index, n.neighbor_end_index)
+                        (
+                            n.feature_id,
+                            n.self_start_index,
+                            n.self_end_index,
+                            n.neighbor_start_index,
+                            n.neighbor_end_index,
+                        )
                     )
                     b.nb_bcount[side].append(len(n.boundaries))
                     b.nb_brows[side].extend(
-                        (s.lane_start_index, s.lane_end_index, s.boundary_feature_id, s.boundary_type)
+                        (
+                            s.lane_start_index,
+                            s.lane_end_index,
+                            s.boundary_feature_id,
+                            s.boundary_type,
+                        )
                         for s in n.boundaries
                     )
             for side, segs in ((0, f.left_boundaries), (1, f.right_boundaries)):
                 b.b_count[side][i] = len(segs)
                 b.b_rows[side].extend(
-                    (s.lane_start_index, s.lane_end_index, s.boundary_feature_id, s.boundary_type) for s in segs
+                    (s.lane_start_index, s.lane_end_index, s.boundary_feature_id, s.boundary_type)
+                    for s in segs
                 )
         npts = [f.points.shape[0] for f in features]
         pts = np.concatenate([f.points for f in features]) if nf else np.zeros((0, 3), np.float64)
@@ -202,14 +227,24 @@ class _Builder:
                 self.list_vals[k].extend(vals)
                 self.list_count[k, i] = len(vals)
 
-    def finish(self, ids: np.ndarray, kinds: np.ndarray, point_offsets: np.ndarray, points: np.ndarray) -> MapColumns:
-        lists = [(offsets_of(self.list_count[k]), np.array(self.list_vals[k], np.int64)) for k in range(3)]
+    def finish(
+        self, ids: np.ndarray, kinds: np.ndarray, point_offsets: np.ndarray, points: np.ndarray
+    ) -> MapColumns:
+        lists = [
+            (offsets_of(self.list_count[k]), np.array(self.list_vals[k], np.int64))
+            for k in range(3)
+        ]
         nbs = [
-            NeighborColumns.build(self.nb_count[s], self.nb_rows[s], self.nb_bcount[s], self.nb_brows[s])
+            NeighborColumns.build(
+                self.nb_count[s], self.nb_rows[s], self.nb_bcount[s], self.nb_brows[s]
+            )
             for s in (0, 1)
         ]
         brs = [
-            (offsets_of(self.b_count[s]), np.array(self.b_rows[s], np.int64).reshape(len(self.b_rows[s]), 4))
+            (
+                offsets_of(self.b_count[s]),
+                np.array(self.b_rows[s], np.int64).reshape(len(self.b_rows[s]), 4),
+            )
             for s in (0, 1)
         ]
         return MapColumns(

@@ -186,11 +186,16 @@ def convert_shard(
         res.skipped.append({"index": err.index, "offset": err.offset, "error": str(err)})
 
     def flush() -> None:
+        if not len(builder):
+            return
         for t, table in builder.flush().items():
             if t not in writers:
                 tmp[t].parent.mkdir(parents=True, exist_ok=True)
                 writers[t] = pq.ParquetWriter(
-                    tmp[t], SCHEMAS[t], use_dictionary=_DICT_COLUMNS.get(t, ["scenario_id"]), **_PARQUET_OPTS
+                    tmp[t],
+                    SCHEMAS[t],
+                    use_dictionary=_DICT_COLUMNS.get(t, ["scenario_id"]),
+                    **_PARQUET_OPTS,
                 )
             writers[t].write_table(table)
             rows[t] += table.num_rows
@@ -349,7 +354,9 @@ def convert(
         results.append(res)
         entry = asdict(res)
         entry["status"] = "done" if res.status in ("done", "cached") else "failed"
-        entry["files"] = {t: str(_table_path(out, t, res.name).relative_to(out)) for t in TABLE_NAMES}
+        entry["files"] = {
+            t: str(_table_path(out, t, res.name).relative_to(out)) for t in TABLE_NAMES
+        }
         entry["converted_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         manifest["shards"][res.name] = entry
         _atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True))
@@ -376,7 +383,9 @@ def convert(
                     pending = set(futs)
                     stop = False
                     while pending:
-                        done, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+                        done, pending = cf.wait(
+                            pending, timeout=0.2, return_when=cf.FIRST_COMPLETED
+                        )
                         bar.drain(queue)
                         for f in done:
                             res = f.result()
@@ -407,7 +416,13 @@ class _Progress:
         self.t0 = time.perf_counter()
         if not show:
             return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         self.prog = Progress(
             TextColumn("[bold]convert[/bold]"),

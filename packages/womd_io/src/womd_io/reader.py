@@ -8,11 +8,10 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from womd_io.codec import decode_scenario
+from womd_io.codec import DecodeError, decode_scenario
 from womd_io.scenario import Scenario
 from womd_io.tables import TABLE_NAMES, scenarios_from_tables
 from womd_io.tfrecord import RecordError, iter_records
-from womd_io.codec import DecodeError
 
 __all__ = ["read_scenarios", "read_tfrecord_scenarios", "dataset_shards"]
 
@@ -26,15 +25,15 @@ def dataset_shards(path: str | os.PathLike[str]) -> list[dict[str, Path]]:
     p = Path(path)
     if p.is_file():
         if p.parent.name not in TABLE_NAMES:
-            raise ValueError(
-                f"{p}: not inside a womd_io table folder ({', '.join(TABLE_NAMES)}/)"
-            )
+            raise ValueError(f"{p}: not inside a womd_io table folder ({', '.join(TABLE_NAMES)}/)")
         root, names = p.parent.parent, [p.name]
     elif p.is_dir():
         root = p
         if not (root / "scenarios").is_dir():
             raise ValueError(f"{p}: not a womd_io Parquet dataset (no scenarios/ folder)")
-        names = sorted(q.name for q in (root / "scenarios").glob("*.parquet") if not q.name.startswith("."))
+        names = sorted(
+            q.name for q in (root / "scenarios").glob("*.parquet") if not q.name.startswith(".")
+        )
     else:
         raise FileNotFoundError(f"{p}: no such file or folder")
     out = []

@@ -238,7 +238,7 @@ def _scenarios_table(
     scenarios: Sequence[Scenario], sources: Sequence[tuple[str, int, int]], nfeat: list[int]
 ) -> pa.Table:
     def lists(name: str, typ: pa.DataType, dtype: type) -> pa.Array:
-        arrs = [np.asarray(getattr(s, name), dtype) for s in scenarios]
+        arrs: list[np.ndarray] = [np.asarray(getattr(s, name), dtype) for s in scenarios]
         vals = np.concatenate(arrs) if arrs else np.zeros(0, dtype)
         return _list(offsets_of([a.shape[0] for a in arrs]), pa.array(vals, typ), pa.list_(typ))
 
@@ -249,7 +249,9 @@ def _scenarios_table(
         "sdc_track_index": pa.array([s.sdc_track_index for s in scenarios], pa.int32()),
         "num_tracks": pa.array([s.tracks.num_tracks for s in scenarios], pa.int32()),
         "num_map_features": pa.array(nfeat, pa.int32()),
-        "num_dynamic_map_states": pa.array([s.num_dynamic_map_states for s in scenarios], pa.int32()),
+        "num_dynamic_map_states": pa.array(
+            [s.num_dynamic_map_states for s in scenarios], pa.int32()
+        ),
         "num_signal_states": pa.array([len(s.signal_states) for s in scenarios], pa.int32()),
         "timestamps_seconds": lists("timestamps_seconds", pa.float64(), np.float64),
         "tracks_to_predict": lists("tracks_to_predict", pa.int32(), np.int32),
@@ -302,7 +304,11 @@ def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
     for name in _STATE_COLS:
         typ = TRACKS_SCHEMA.field(name).type
         parts = [getattr(s.tracks, name).reshape(-1) for s in scenarios]
-        cols[name] = cat(parts).astype(typ.to_pandas_dtype()) if parts else np.zeros(0, typ.to_pandas_dtype())
+        cols[name] = (
+            cat(parts).astype(typ.to_pandas_dtype())
+            if parts
+            else np.zeros(0, typ.to_pandas_dtype())
+        )
     parts = [_tracks_presence(s.tracks).reshape(-1) for s in scenarios]
     cols["present"] = cat(parts).astype(np.uint16) if parts else np.zeros(0, np.uint16)
     arrays = [
@@ -312,10 +318,15 @@ def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
 
 
-def _cat_lists(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenate (offsets, values) pairs of several owners' lists into one pair."""
+def _cat_lists(
+    parts: list[tuple[np.ndarray, np.ndarray]],
+    empty: tuple[int, ...] = (0,),
+    dtype: type = np.int64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate (offsets, values) pairs of several owners' lists into one pair
+    (``empty``/``dtype``: the values when there are no parts)."""
     if not parts:
-        return np.zeros(1, np.int64), np.zeros(0, np.int64)
+        return np.zeros(1, np.int64), np.zeros(empty, dtype)
     offs, vals = [], []
     base = 0
     for off, val in parts:
@@ -357,20 +368,30 @@ def _map_table(cols: list[MapColumns], ids: list[str]) -> pa.Table:
     counts = [len(c) for c in cols]
 
     def cat(name: str, dtype: type) -> np.ndarray:
-        return np.concatenate([getattr(c, name) for c in cols]).astype(dtype, copy=False) if cols else np.zeros(0, dtype)
+        return (
+            np.concatenate([getattr(c, name) for c in cols]).astype(dtype, copy=False)
+            if cols
+            else np.zeros(0, dtype)
+        )
 
     def ints(off_name: str, val_name: str) -> pa.Array:
         off, val = _cat_lists([(getattr(c, off_name), getattr(c, val_name)) for c in cols])
-        return _list(off, pa.array(val.astype(np.int64, copy=False), pa.int64()), pa.list_(pa.int64()))
+        return _list(
+            off, pa.array(val.astype(np.int64, copy=False), pa.int64()), pa.list_(pa.int64())
+        )
 
     def bounds(off_name: str, val_name: str) -> pa.Array:
         off, val = _cat_lists([(getattr(c, off_name), getattr(c, val_name)) for c in cols])
         return _list(off, _boundary_array(val.reshape(-1, 4)), pa.list_(BOUNDARY_TYPE))
 
-    poff, pts = _cat_lists([(c.point_offsets, c.points) for c in cols])
+    poff, pts = _cat_lists([(c.point_offsets, c.points) for c in cols], (0, 3), np.float64)
     pts = pts.reshape(-1, 3)
     f64l = pa.list_(pa.float64())
-    fidx = np.concatenate([np.arange(c, dtype=np.int32) for c in counts]) if counts else np.zeros(0, np.int32)
+    fidx = (
+        np.concatenate([np.arange(c, dtype=np.int32) for c in counts])
+        if counts
+        else np.zeros(0, np.int32)
+    )
     arrays = [
         _ids_column(ids, counts),
         pa.array(fidx, pa.int32()),
@@ -400,7 +421,11 @@ def _signals_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
     counts = [len(x) for x in ss]
 
     def cat(name: str, dtype: type) -> np.ndarray:
-        return np.concatenate([getattr(x, name) for x in ss]).astype(dtype) if ss else np.zeros(0, dtype)
+        return (
+            np.concatenate([getattr(x, name) for x in ss]).astype(dtype)
+            if ss
+            else np.zeros(0, dtype)
+        )
 
     stop = np.concatenate([x.stop_point for x in ss]) if ss else np.zeros((0, 3))
     arrays = [
@@ -435,27 +460,33 @@ def _boundaries_from(arr: pa.ListArray) -> list[tuple[BoundarySegment, ...]]:
     segs = [BoundarySegment(a, b, c, d) for a, b, c, d in zip(*cols, strict=True)]
     off = arr.offsets.to_numpy()
     base = off[0]
-    return [tuple(segs[a - base : z - base]) for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+    return [
+        tuple(segs[a - base : z - base])
+        for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)
+    ]
 
 
 def _neighbors_from(arr: pa.ListArray) -> list[tuple[LaneNeighbor, ...]]:
     flat = arr.flatten()
     cols = [flat.field(k).to_numpy(zero_copy_only=False).tolist() for k in range(5)]
     bnds = _boundaries_from(flat.field(5))
-    nbs = [
-        LaneNeighbor(a, b, c, d, e, bd)
-        for a, b, c, d, e, bd in zip(*cols, bnds, strict=True)
-    ]
+    nbs = [LaneNeighbor(a, b, c, d, e, bd) for a, b, c, d, e, bd in zip(*cols, bnds, strict=True)]
     off = arr.offsets.to_numpy()
     base = off[0]
-    return [tuple(nbs[a - base : z - base]) for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+    return [
+        tuple(nbs[a - base : z - base])
+        for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)
+    ]
 
 
 def _int_lists(arr: pa.ListArray) -> list[tuple[int, ...]]:
     vals = arr.flatten().to_numpy(zero_copy_only=False).tolist()
     off = arr.offsets.to_numpy()
     base = off[0]
-    return [tuple(vals[a - base : z - base]) for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)]
+    return [
+        tuple(vals[a - base : z - base])
+        for a, z in zip(off[:-1].tolist(), off[1:].tolist(), strict=True)
+    ]
 
 
 def scenarios_from_tables(tables: dict[str, pa.Table]) -> Iterator[Scenario]:
@@ -496,7 +527,9 @@ def scenarios_from_tables(tables: dict[str, pa.Table]) -> Iterator[Scenario]:
             step=sgc["step"][ga:gz].astype(np.int32),
             lane_id=sgc["lane_id"][ga:gz].copy(),
             state=sgc["state"][ga:gz].copy(),
-            stop_point=np.stack([sgc["stop_x"][ga:gz], sgc["stop_y"][ga:gz], sgc["stop_z"][ga:gz]], 1),
+            stop_point=np.stack(
+                [sgc["stop_x"][ga:gz], sgc["stop_y"][ga:gz], sgc["stop_z"][ga:gz]], 1
+            ),
         )
         yield Scenario(
             scenario_id=sid,
@@ -512,7 +545,11 @@ def scenarios_from_tables(tables: dict[str, pa.Table]) -> Iterator[Scenario]:
             objects_of_interest=np.array(scd["objects_of_interest"][i], np.int32),
         )
         fa, ga = fz, gz
-    for name, tab, used in (("tracks", tr, ta), ("map_features", mf, fa), ("signal_states", sg, ga)):
+    for name, tab, used in (
+        ("tracks", tr, ta),
+        ("map_features", mf, fa),
+        ("signal_states", sg, ga),
+    ):
         if tab.num_rows != used:
             raise ValueError(f"{name}: {tab.num_rows - used} rows belong to no scenario")
 
@@ -521,7 +558,10 @@ def _features_from_table(t: pa.Table) -> tuple[MapFeature, ...]:
     t = t.combine_chunks()
     if t.num_rows == 0:
         return ()
-    col = {name: t.column(name).chunk(0) if t.column(name).num_chunks else t.column(name) for name in t.column_names}
+    col = {
+        name: t.column(name).chunk(0) if t.column(name).num_chunks else t.column(name)
+        for name in t.column_names
+    }
     x = col["x"]
     off = x.offsets.to_numpy()
     base = off[0]
@@ -530,7 +570,14 @@ def _features_from_table(t: pa.Table) -> tuple[MapFeature, ...]:
     )
     simple = {
         k: col[k].to_numpy(zero_copy_only=False).tolist()
-        for k in ("feature_id", "kind", "lane_type", "speed_limit_mph", "interpolating", "line_type")
+        for k in (
+            "feature_id",
+            "kind",
+            "lane_type",
+            "speed_limit_mph",
+            "interpolating",
+            "line_type",
+        )
     }
     entry = _int_lists(col["entry_lanes"])
     exit_ = _int_lists(col["exit_lanes"])

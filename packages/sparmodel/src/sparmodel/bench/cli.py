@@ -56,6 +56,7 @@ def bench_command(
     work: Path | None = typer.Option(None, "--work", help="synthetic artifacts (default OUT/data)"),
     pool: int = typer.Option(104, "--pool", min=1, help="synthetic scenes generated (>= largest)"),
     seed: int = typer.Option(20240611, "--seed", help="synthetic scene seed"),
+    synth_preset: str = typer.Option("womd", "--synth-preset", help="SynthConfig preset"),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: default)"),
     memory: bool = typer.Option(True, "--memory/--no-memory", help="measure peak memory"),
     flops: bool = typer.Option(True, "--flops/--no-flops", help="count FLOPs of the largest batch"),
@@ -71,7 +72,9 @@ def bench_command(
     if dtype not in ("fp32", "bf16"):
         raise typer.BadParameter(f"--dtype must be fp32 or bf16, got {dtype!r}")
     sizes = _parse_sizes(scenes)
-    src = SceneSource.parse(source, work or (out / "data"), max(pool, max(sizes)), seed=seed)
+    src = SceneSource.parse(
+        source, work or (out / "data"), max(pool, max(sizes)), seed=seed, synth_preset=synth_preset
+    )
     opts = BenchOptions(
         out_dir=str(out),
         source=src,

@@ -90,7 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--depth", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     args = p.parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     model, _ = build_model(ModelSpec(preset=args.preset, ckpt=args.ckpt), args.device)
     batch = GraphBatch.from_graph(load_graph(args.graph), args.device)
     print(f"agents {batch.num_agents}, lanes {batch.num_lanes}, "

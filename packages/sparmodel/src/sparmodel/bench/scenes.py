@@ -138,9 +138,10 @@ def prepare_synthetic(source: SceneSource, log: Log = lambda s: None) -> ScenePo
     work.mkdir(parents=True, exist_ok=True)
     synth_cfg = SynthConfig.preset(source.synth_preset)
     graph_cfg = GraphConfig.preset(source.graph_preset)
+    num_shards = min(source.num_shards, source.num_scenes)  # no empty shards
     want = {
         "num_scenes": source.num_scenes,
-        "num_shards": source.num_shards,
+        "num_shards": num_shards,
         "seed": source.seed,
         "synth_config_hash": synth_cfg.config_hash(),
     }
@@ -155,7 +156,7 @@ def prepare_synthetic(source: SceneSource, log: Log = lambda s: None) -> ScenePo
         log(f"generating {source.num_scenes} synthetic scenes (seed {source.seed})")
         t0 = time.perf_counter()
         write_synthetic_shards(
-            tf_dir, source.num_scenes, source.num_shards, source.seed, config=synth_cfg
+            tf_dir, source.num_scenes, num_shards, source.seed, config=synth_cfg
         )
         timings["synth"] = time.perf_counter() - t0
         record = {"synth": want}

@@ -155,13 +155,16 @@ def time_interleaved(
     warmup: int = 5,
     budget_s: float | None = None,
     min_runs: int = 3,
+    warmup_cap_s: float = 2.0,
 ) -> dict[str, LatencyStats]:
     """Time several forward passes round-robin: run ``k`` of every callable, then run ``k + 1``.
 
     On a machine shared with other work, load changes over seconds; interleaving spreads it
     evenly over the compared graphs, so their latency *ratios* stay fair even when absolute
     times drift. A callable leaves the rotation after ``runs`` runs, or once its measured time
-    reaches ``budget_s`` with at least ``min(min_runs, runs)`` runs.
+    reaches ``budget_s`` with at least ``min(min_runs, runs)`` runs. Warm-up of a callable stops
+    early once its warm-up runs took ``warmup_cap_s`` seconds (a dense graph at 80 scenes on a
+    CPU takes seconds per pass; one warm-up pass is then enough).
     """
     if runs < 1 or warmup < 0:
         raise ValueError(f"need runs >= 1 and warmup >= 0, got {runs}, {warmup}")
@@ -170,12 +173,17 @@ def time_interleaved(
     floor = min(min_runs, runs)
     times: dict[str, list[float]] = {k: [] for k in fns}
     spent = dict.fromkeys(fns, 0.0)
+    warmups = dict.fromkeys(fns, 0)
     with torch.inference_mode():
-        for fn in fns.values():
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
             for _ in range(warmup):
                 fn()
-        if cuda:
-            torch.cuda.synchronize(dev)
+                warmups[k] += 1
+                if cuda:
+                    torch.cuda.synchronize(dev)
+                if time.perf_counter() - t0 >= warmup_cap_s:
+                    break
         active = list(fns)
         while active:
             for k in list(active):
@@ -197,4 +205,6 @@ def time_interleaved(
                 n = len(times[k])
                 if n >= runs or (budget_s is not None and spent[k] >= budget_s and n >= floor):
                     active.remove(k)
-    return {k: LatencyStats.from_times(v, warmup=warmup, device=str(dev)) for k, v in times.items()}
+    return {
+        k: LatencyStats.from_times(v, warmup=warmups[k], device=str(dev)) for k, v in times.items()
+    }

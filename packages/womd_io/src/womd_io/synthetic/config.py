@@ -37,7 +37,7 @@ class SynthConfig:
     num_steps: int = 91
     current_time_index: int = 10
     dt: float = 0.1
-    burn_in_steps: int = 40  # simulated before the first recorded step so queues form
+    burn_in_steps: int = 30  # simulated before the first recorded step so queues form
 
     # --- road network: a grid of roads, intersections at the crossings ---
     grid_rows: IntRange = (1, 3)  # horizontal roads
@@ -60,32 +60,36 @@ class SynthConfig:
     point_spacing: float = 0.5  # WOMD polylines are sampled about every 0.5 m
 
     # --- traffic signals (per intersection, 4 protected phases) ---
-    green_time: Range = (7.0, 16.0)
-    left_arrow_time: Range = (4.0, 8.0)
+    green_time: Range = (10.0, 20.0)
+    left_arrow_time: Range = (4.0, 7.0)
     yellow_time: float = 3.0
     all_red_time: float = 1.0
 
     # --- vehicles (IDM, Treiber et al. 2000) ---
-    vehicle_density: Range = (22.0, 40.0)  # vehicles per km of lane at the start
-    arrival_rate: Range = (0.04, 0.12)  # new vehicles per second per map-entry lane
+    vehicle_density: Range = (36.0, 62.0)  # vehicles per km of lane at the start
+    local_density_factor: float = 0.6  # local roads carry less traffic than arterials
+    arrival_rate: Range = (0.03, 0.08)  # new vehicles per second per map-entry lane
     truck_fraction: float = 0.06
     desired_speed_factor: Range = (0.85, 1.15)  # times the speed limit, per vehicle
     max_accel: Range = (1.2, 2.2)  # IDM a [m/s^2]
     comfort_decel: Range = (1.5, 2.5)  # IDM b [m/s^2]
     time_headway: Range = (1.0, 1.8)  # IDM T [s]
     min_gap: Range = (1.5, 3.0)  # IDM s0 [m]
+    speed_dip_rate: float = 0.05  # random slow-downs per vehicle per second
+    speed_dip_factor: Range = (0.45, 0.8)  # desired speed during a slow-down, times normal
+    speed_dip_duration: Range = (1.5, 3.5)  # [s]
     lane_change_rate: float = 0.04  # discretionary lane-change attempts per vehicle per second
-    parked_per_km: Range = (10.0, 40.0)  # parked vehicles per km of local kerb
+    parked_per_km: Range = (15.0, 45.0)  # parked vehicles per km of local kerb
 
     # --- vulnerable road users ---
-    pedestrians: IntRange = (4, 16)  # per scene
+    pedestrians: IntRange = (6, 28)  # per scene
     pedestrian_speed: Range = (0.9, 1.6)
     standing_pedestrian_fraction: float = 0.3
     cyclists: IntRange = (1, 5)  # per scene
     cyclist_speed: Range = (3.5, 6.5)
 
     # --- sensing (validity) ---
-    sensor_range: Range = (65.0, 85.0)  # around the SDC [m]
+    sensor_range: Range = (80.0, 110.0)  # around the SDC [m]
     occlusion: bool = True  # line-of-sight occlusion by vehicles
     dropout_probability: float = 0.15  # per track: one random gap of missing states
     dropout_length: IntRange = (2, 12)  # steps
@@ -116,7 +120,7 @@ class SynthConfig:
             "block_length", "stub_length", "lane_width", "piece_length", "warp_amplitude",
             "warp_wavelength", "green_time", "left_arrow_time", "vehicle_density",
             "arrival_rate", "desired_speed_factor", "max_accel", "comfort_decel",
-            "time_headway", "min_gap", "parked_per_km", "pedestrian_speed", "cyclist_speed",
+            "time_headway", "min_gap", "parked_per_km", "speed_dip_factor", "speed_dip_duration", "pedestrian_speed", "cyclist_speed",
             "sensor_range", "global_offset",
         ):  # fmt: skip
             _check_range(name, getattr(self, name), low=0.0)
@@ -189,9 +193,9 @@ _PRESETS: dict[str, SynthConfig] = {
         stub_drop_probability=0.0,
         min_lanes=20,
         max_lanes=140,
-        pedestrians=(2, 6),
+        pedestrians=(3, 10),
         cyclists=(0, 2),
-        sensor_range=(55.0, 70.0),
+        sensor_range=(60.0, 80.0),
         burn_in_steps=30,
     ),
 }

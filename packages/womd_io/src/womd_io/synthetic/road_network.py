@@ -73,6 +73,7 @@ class LanePlan:
     intersection: int = -1
     turn: int = Turn.NONE
     approach_leg: int = -1  # connectors: the leg the vehicle comes from
+    arterial: bool = False
     position: int = 0  # lane position on its road, 0 = next to the centre line
     num_positions: int = 1  # lanes per direction on its road
     width: float = 3.5
@@ -140,6 +141,7 @@ class LaneTable:
     is_entry: B  # lanes that start at the map boundary
     rightmost: B
     width: F64
+    arterial: B
 
     @property
     def num_lanes(self) -> int:
@@ -420,6 +422,7 @@ class _Builder:
                                              int(RoadLineType.BROKEN_SINGLE_WHITE if k < n - 1 else RoadLineType.UNKNOWN))  # fmt: skip
                         li = self._add_lane(
                             pts, st, line_id=line_id, speed_mph=rd.speed, position=k,
+                            arterial=rd.arterial,
                             num_positions=n, width=w,
                         )  # fmt: skip
                         lane = self.lanes[li]
@@ -683,7 +686,11 @@ def _batch_resample(
     xys = np.split(out, split)
     ex: list[F64] = []
     if extras is not None:
-        e = np.interp(key_out, key_in, np.concatenate(extras))
+        fe = np.concatenate(extras)
+        nan_in = np.isnan(fe)
+        e = np.interp(key_out, key_in, np.where(nan_in, 0.0, fe))
+        # a polyline whose channel is NaN (connectors) stays NaN
+        e[np.repeat(nan_in[starts], n_out)] = np.nan
         ex = np.split(e, split)
     return xys, ex
 
@@ -742,6 +749,7 @@ def _lane_table(lanes: list[LanePlan], rng: np.random.Generator) -> LaneTable:
         is_entry=np.array([not ln.entry for ln in lanes]),
         rightmost=np.array([ln.position == ln.num_positions - 1 for ln in lanes]),
         width=np.array([ln.width for ln in lanes]),
+        arterial=np.array([ln.arterial for ln in lanes]),
     )  # fmt: skip
 
 

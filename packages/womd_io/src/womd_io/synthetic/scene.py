@@ -174,7 +174,7 @@ def generate_scene(seed: int, config: SynthConfig | None = None, index: int = 0)
 
     radius = 0.35 * (length + width).astype(np.float64)
     is_veh = (kind == AgentKind.MOVING_VEHICLE) | (kind == AgentKind.PARKED)
-    valid = validity(xy, exists, radius, is_veh, sdc, rng, cfg)  # [N, T]
+    valid = validity(xy, exists, radius, height.astype(np.float64), is_veh, sdc, rng, cfg)  # [N, T]
     keep = np.flatnonzero(valid.any(axis=1))
     # shuffle the track order (WOMD's order carries no meaning)
     keep = keep[rng.permutation(keep.size)]

@@ -2,8 +2,11 @@
 
 A state is valid when the agent exists (is on the map), lies within ``sensor_range`` of the
 SDC and is not hidden behind a vehicle. Occlusion is line of sight from the SDC: each of the
-``OCCLUDERS`` vehicles nearest the SDC at a step hides every agent farther away whose whole
-angular extent falls inside its own (extents from a disc of radius ``0.35 (length + width)``).
+``OCCLUDERS`` vehicles nearest the SDC at a step hides an agent farther away when the agent's whole
+angular extent falls inside the occluder's (extents from discs of radius
+``0.35 (length + width)``) and the occluder, seen from a sensor ``SENSOR_HEIGHT`` m above the
+ground, covers more than 60 % of the agent's height: a roof-mounted lidar sees over a car
+at a far target, but not over a truck or at a short target right behind a car.
 A fraction ``dropout_probability`` of the tracks also loses one random run of
 ``dropout_length`` steps (missed detections), and gaps of a single step between valid states
 are closed, as a tracker coasting through one missed frame would. The SDC is valid whenever
@@ -20,13 +23,15 @@ from .config import SynthConfig
 F64 = npt.NDArray[np.float64]
 B = npt.NDArray[np.bool_]
 
-OCCLUDERS = 16
+OCCLUDERS = 12
+SENSOR_HEIGHT = 2.3
 
 
 def validity(
     xy: F64,
     exists: B,
     radius: F64,
+    height: F64,
     is_vehicle: B,
     sdc: int,
     rng: np.random.Generator,
@@ -35,7 +40,7 @@ def validity(
     """``[N, T]`` validity of ``N`` agents over the ``T`` recorded steps.
 
     ``xy`` ``[T, N, 2]`` positions (any value where ``exists`` ``[T, N]`` is False),
-    ``radius`` ``[N]`` the agents' occluding/visible radius, ``is_vehicle`` ``[N]`` which
+    ``radius`` / ``height`` ``[N]`` the agents' occluding/visible radius and height, ``is_vehicle`` ``[N]`` which
     agents can occlude, ``sdc`` the index of the observer.
     """
     steps, n = exists.shape
@@ -58,7 +63,13 @@ def validity(
         half_a = np.arcsin(np.clip(radius[None, :] / np.maximum(rng_dist, 1e-3), 0.0, 1.0))
         dphi = np.abs((ang[:, :, None] - ang_o[:, None, :] + np.pi) % (2 * np.pi) - np.pi)
         behind = rng_dist[:, :, None] > (r_o + rad_o)[:, None, :] + radius[None, :, None] + 0.5
-        hidden = behind & (dphi + half_a[:, :, None] < half_o[:, None, :])
+        h_o = height[near][:, None, :]
+        ratio = rng_dist[:, :, None] / np.maximum(r_o, 1e-3)[:, None, :]
+        h_block = np.where(
+            h_o >= SENSOR_HEIGHT, np.inf, SENSOR_HEIGHT - (SENSOR_HEIGHT - h_o) * ratio
+        )
+        tall = h_block > 0.6 * height[None, :, None]
+        hidden = behind & tall & (dphi + half_a[:, :, None] < half_o[:, None, :])
         hidden &= np.isfinite(r_o)[:, None, :]
         hidden &= near[:, None, :] != np.arange(n)[None, :, None]
         visible &= ~hidden.any(axis=2)

@@ -14,9 +14,14 @@ with ``s`` the bumper-to-bumper gap to the leader and ``dv`` the approach rate. 
 the nearest agent ahead along the route (same lane or one of the next route lanes). Standing
 obstacles with ``dv = v`` stop the agent at red or yellow lights (if it can still stop at
 3 m/s^2), at an all-way stop line (until it has stopped for 1 s and the intersection has no
-agent on a conflicting connector, first come first served), and before a crosswalk a
+agent in the first half of a conflicting connector, first come first served), and before a crosswalk a
 pedestrian is on. The desired speed is the lane's limit times a personal factor, lowered
-ahead of slower lanes (turns) so that the agent can brake to them at ``b``.
+ahead of slower lanes (turns) so that the agent can brake to them at ``b``. Drivers also
+slow down at random now and then (``speed_dip_rate`` per second: the desired speed drops to
+``speed_dip_factor`` of normal for ``speed_dip_duration`` seconds), the stochastic element of
+the Nagel-Schreckenberg model (Nagel and Schreckenberg, J. Phys. I France 2, 2221, 1992) in
+continuous form; the free-road term is bounded below by ``-b`` so that such a dip, or a lower
+limit, is met by comfortable braking rather than by the raw IDM term.
 
 Lane changes are discretionary, a simplified MOBIL rule (Kesting, Treiber and Helbing,
 "General lane-changing model MOBIL for car-following models", Transp. Res. Rec. 1999, 2007):
@@ -125,7 +130,8 @@ def _place_initial(
         pieces = np.flatnonzero(tab.line_id == line_id)
         pieces = pieces[np.argsort(tab.station0[pieces])]
         t0, t1 = tab.station0[pieces[0]], tab.station1[pieces[-1]]
-        n = int(rng.poisson(density * (t1 - t0)))
+        dens = density * (1.0 if tab.arterial[pieces[0]] else cfg.local_density_factor)
+        n = int(rng.poisson(dens * (t1 - t0)))
         if n == 0:
             continue
         # spaced positions: sorted uniform with a minimum spacing of 9 m
@@ -142,6 +148,23 @@ def _place_initial(
     return lane, np.concatenate(s_out), tab.rightmost[lane]
 
 
+class _RouteCache:
+    """Per-agent arrays derived from the route, refreshed only for agents whose route changed.
+
+    ``cum`` ``[N, K]`` arc position of the start of each route lane (inf past the route's end),
+    ``lim`` ``[N, K]`` the agent's desired speed on each route lane, ``stop`` ``[N, K]`` whether
+    the lane starts at an all-way stop line, ``cw`` / ``cw_row`` ``[N, 2K]`` arc positions and
+    rows of the crosswalk conflict points on the route.
+    """
+
+    def __init__(self, n: int, k: int) -> None:
+        self.cum = np.full((n, k), np.inf)
+        self.lim = np.zeros((n, k))
+        self.stop = np.zeros((n, k), dtype=bool)
+        self.cw = np.full((n, 2 * k), np.inf)
+        self.cw_row = np.zeros((n, 2 * k), dtype=np.int64)
+
+
 def simulate_traffic(
     net: RoadNetwork,
     signals: SignalPlan,
@@ -151,10 +174,12 @@ def simulate_traffic(
 ) -> TrafficSim:
     """Run the lane-following simulation for ``cfg.total_steps`` steps.
 
-    ``occupied`` ``[T, C]`` flags crosswalk conflict points with a pedestrian on them.
+    ``occupied`` ``[T, C]`` flags crosswalk conflict points with a pedestrian on them. All
+    per-step work is vectorized over the agent pool; inactive agents sit on a padding lane.
     """
     tab = net.table
     nl = tab.num_lanes
+    pad = nl  # padding lane index (also reached through index -1)
     steps = cfg.total_steps
     dt = cfg.dt
     routes = _Routes(net, rng)
@@ -165,14 +190,9 @@ def simulate_traffic(
     entries = np.flatnonzero(tab.is_entry & ~tab.is_connector)
     horizon = steps * dt
     rate = rng.uniform(*cfg.arrival_rate)
-    arr_lane_l, arr_time_l = [], []
-    for e in entries:
-        k = int(rng.poisson(rate * horizon))
-        if k:
-            arr_lane_l.append(np.full(k, e))
-            arr_time_l.append(np.sort(rng.uniform(0.0, horizon, size=k)))
-    arr_lane = np.concatenate(arr_lane_l) if arr_lane_l else np.zeros(0, np.int64)
-    arr_time = np.concatenate(arr_time_l) if arr_time_l else np.zeros(0)
+    k_arr = rng.poisson(rate * horizon, size=entries.shape[0])
+    arr_lane = np.repeat(entries, k_arr)
+    arr_time = rng.uniform(0.0, horizon, size=arr_lane.shape[0])
     n = n0 + arr_lane.shape[0]
     n_cyc = int(rng.integers(cfg.cyclists[0], cfg.cyclists[1] + 1))
     is_cyc = np.zeros(n, dtype=bool)
@@ -190,47 +210,23 @@ def simulate_traffic(
     s0 = rng.uniform(*cfg.min_gap, n)
     cyc = sample_cyclists(int(is_cyc.sum()), rng, cfg)
     length[is_cyc], width[is_cyc], height[is_cyc] = cyc.length, cyc.width, cyc.height
-    cyc_speed = np.zeros(n)
+    cyc_speed = np.full(n, np.inf)
     cyc_speed[is_cyc] = cyc.desired_speed
-    a_max[is_cyc] = 1.0
-    b_comf[is_cyc] = 1.5
-    t_head[is_cyc] = 1.0
-    s0[is_cyc] = 1.5
-    # cyclists ride at the right of their lane
+    vfac[is_cyc] = 1.0
+    a_max[is_cyc], b_comf[is_cyc], t_head[is_cyc], s0[is_cyc] = 1.0, 1.5, 1.0, 1.5
+    sqrt_ab2 = 2.0 * np.sqrt(a_max * b_comf)
+    half_len = 0.5 * length
+    # lateral bias: cyclists ride at the right of their lane
     bias = np.where(is_cyc, -1.0, 0.0)
 
-    lane = np.full(n, -1, dtype=np.int64)
-    lane[:n0] = lane0
-    lane[n0:] = arr_lane
-    s = np.zeros(n)
-    s[:n0] = s_init
-    route = routes.walk(np.maximum(lane, 0))
-    route[lane < 0] = -1
-    limit0 = np.where(is_cyc, np.minimum(cyc_speed, tab.speed_limit[lane]), vfac * tab.speed_limit[lane])
-    v = np.zeros(n)
-    v[:n0] = limit0[:n0] * rng.uniform(0.4, 1.0, n0)
-    v[n0:] = limit0[n0:] * rng.uniform(0.7, 1.0, n - n0)
-    active = np.zeros(n, dtype=bool)
-    active[:n0] = True
-    pending = np.zeros(n, dtype=bool)
-    pending[n0:] = True
-    spawn_time = np.full(n, np.inf)
-    spawn_time[n0:] = arr_time
-    exited = np.zeros(n, dtype=bool)
-    # lane change state: lateral offset d (left positive) relative to the lane centre
-    lc_d0 = np.zeros(n)
-    lc_left = np.zeros(n)  # seconds left in the manoeuvre
-    lc_total = np.ones(n)
-    ghost_lane = np.full(n, -1, dtype=np.int64)
-    ghost_off = np.zeros(n)
-    # all-way stops
+    # padded per-lane tables (row pad == -1 leads nowhere)
+    speed_limit = np.concatenate([tab.speed_limit, [30.0]])
+    lane_len = np.concatenate([tab.length, [np.inf]])
+    lane_len_r = np.concatenate([tab.length, [0.0]])
     stop_ctrl = np.zeros(nl + 1, dtype=bool)
     for sg in net.stop_signs:
         stop_ctrl[sg.lanes] = True
-    stop_time = np.full(n, np.inf)
-    released = np.full(n, -1, dtype=np.int64)
-    conflict = _connector_conflicts(net)
-    # crosswalk conflict points per lane (at most 2), padded row nl
+    any_stop = bool(stop_ctrl.any())
     conf_s = np.full((nl + 1, 2), np.inf)
     conf_row = np.zeros((nl + 1, 2), dtype=np.int64)
     fill = np.zeros(nl + 1, dtype=np.int64)
@@ -239,29 +235,73 @@ def simulate_traffic(
         if j < 2:
             conf_s[ln, j], conf_row[ln, j] = cs, r
             fill[ln] += 1
+    occ_pad = np.concatenate([occupied, np.zeros((steps, 1), bool)], axis=1)
+    conf_row = np.where(np.isfinite(conf_s), conf_row, occupied.shape[1])
     red = np.concatenate([signals.red, np.zeros((steps, 1), bool)], axis=1)
     yellow = np.concatenate([signals.yellow, np.zeros((steps, 1), bool)], axis=1)
-    speed_limit = np.concatenate([tab.speed_limit, [30.0]])
-    length_pad = np.concatenate([tab.length, [0.0]])
+    conflict = _connector_conflicts(net)
     road_piece = np.flatnonzero(~tab.is_connector)
     piece_key = tab.line_id[road_piece] * KEY + tab.station0[road_piece]
     piece_order = np.argsort(piece_key)
     piece_key, road_piece = piece_key[piece_order], road_piece[piece_order]
-    # per-lane desired speed of each agent
-    desired = np.where(is_cyc, cyc_speed, 0.0)
+    width_pad = np.concatenate([tab.width, [3.5]])
+    cyc_off = np.maximum(0.5 * width_pad - 0.9, 0.0)
+
+    # ---- state ---------------------------------------------------------------------------
+    lane = np.full(n, pad, dtype=np.int64)
+    lane[:n0] = lane0
+    spawn_lane = np.full(n, pad, dtype=np.int64)
+    spawn_lane[n0:] = arr_lane
+    s = np.zeros(n)
+    s[:n0] = s_init
+    route = np.full((n, ROUTE), -1, dtype=np.int64)
+    route[:n0] = routes.walk(lane0)
+    v = np.zeros(n)
+    lim_spawn = np.minimum(cyc_speed, vfac * speed_limit[np.where(lane < pad, lane, spawn_lane)])
+    v[:n0] = lim_spawn[:n0] * rng.uniform(0.4, 1.0, n0)
+    v_arrive = lim_spawn * rng.uniform(0.7, 1.0, n)
+    active = np.zeros(n, dtype=bool)
+    active[:n0] = True
+    pending = np.zeros(n, dtype=bool)
+    pending[n0:] = True
+    spawn_time = np.full(n, np.inf)
+    spawn_time[n0:] = arr_time
+    lc_d0 = np.zeros(n)  # lateral offset of the old lane centre (left positive)
+    lc_left = np.zeros(n)  # seconds left in the manoeuvre
+    lc_total = np.ones(n)
+    ghost_lane = np.full(n, -1, dtype=np.int64)
+    ghost_off = np.zeros(n)
+    stop_time = np.full(n, np.inf)
+    released = np.full(n, -2, dtype=np.int64)
+    dip_until = np.full(n, -1.0)
+    dip_factor = np.ones(n)
+    cache = _RouteCache(n, ROUTE)
+    kidx = np.arange(ROUTE)
+
+    def refresh(rows: I64) -> None:
+        r = route[rows]
+        ln = lane_len_r[r]
+        cum = np.zeros(r.shape)
+        cum[:, 1:] = np.cumsum(ln[:, :-1], axis=1)
+        cache.cum[rows] = np.where(r >= 0, cum, np.inf)
+        cache.lim[rows] = np.minimum(cyc_speed[rows, None], vfac[rows, None] * speed_limit[r])
+        cache.stop[rows] = stop_ctrl[r] & (kidx > 0)
+        cache.cw[rows] = (cum[:, :, None] + conf_s[r]).reshape(rows.shape[0], -1)
+        cache.cw_row[rows] = conf_row[r].reshape(rows.shape[0], -1)
+
+    refresh(np.arange(n0))
 
     # ---- outputs -------------------------------------------------------------------------
-    out_xy = np.full((steps, n, 2), np.nan)
-    out_h = np.zeros((steps, n))
+    out_lane = np.full((steps, n), -1, dtype=np.int64)
+    out_s = np.zeros((steps, n))
+    out_d = np.zeros((steps, n))
     out_v = np.zeros((steps, n))
     out_a = np.zeros((steps, n))
-    out_lane = np.full((steps, n), -1, dtype=np.int64)
     out_leader = np.full((steps, n), -1, dtype=np.int64)
     out_gap = np.full((steps, n), np.inf)
-    out_active = np.zeros((steps, n), dtype=bool)
-    prev_d = np.zeros(n)
     n_lc = 0
-    idx = np.arange(n)
+    agents = np.arange(n)
+    lane_ids = np.arange(nl + 1) * KEY
 
     for t in range(steps):
         now = t * dt
@@ -269,188 +309,182 @@ def simulate_traffic(
         due = pending & (spawn_time <= now)
         if due.any():
             occ_s = np.full(nl + 1, np.inf)
-            np.minimum.at(occ_s, lane[active], s[active] - 0.5 * length[active])
-            ok = due & (occ_s[lane] > length + 8.0)
-            # one arrival per lane per step
-            cand_idx = np.flatnonzero(ok)
-            _, first = np.unique(lane[cand_idx], return_index=True)
-            go = cand_idx[first]
-            active[go] = True
-            pending[go] = False
-            s[go] = 0.0
-            route[go] = routes.walk(lane[go])
+            np.minimum.at(occ_s, lane, s - half_len)
+            cand_idx = np.flatnonzero(due & (occ_s[spawn_lane] > length + 8.0))
+            if cand_idx.size:
+                _, first = np.unique(spawn_lane[cand_idx], return_index=True)
+                go = cand_idx[first]
+                active[go], pending[go] = True, False
+                lane[go], s[go], v[go] = spawn_lane[go], 0.0, v_arrive[go]
+                route[go] = routes.walk(lane[go])
+                refresh(go)
 
-        act = np.flatnonzero(active)
-        # ---- leaders: sort (lane, s) of agents and of lane-change ghosts ------------------
-        gh = act[(ghost_lane[act] >= 0)]
-        e_lane = np.concatenate([lane[act], ghost_lane[gh]])
-        e_s = np.concatenate([s[act], s[gh] + ghost_off[gh]])
-        e_idx = np.concatenate([act, gh])
+        # ---- leaders: sort agents (and lane-change ghosts) along lanes -------------------
+        gh = np.flatnonzero(ghost_lane >= 0)
+        if gh.size:
+            e_lane = np.concatenate([lane, ghost_lane[gh]])
+            e_s = np.concatenate([s, s[gh] + ghost_off[gh]])
+            e_idx = np.concatenate([agents, gh])
+        else:
+            e_lane, e_s, e_idx = lane, s, agents
         key = e_lane * KEY + e_s
         order = np.argsort(key, kind="stable")
-        key, e_lane, e_s, e_idx = key[order], e_lane[order], e_s[order], e_idx[order]
-        m = key.shape[0]
-        rlen = length_pad[route[act]]  # [A, K]
-        rlen[:, 0] = tab.length[lane[act]]
-        cumoff = np.concatenate([np.zeros((act.size, 1)), np.cumsum(rlen[:, :-1], axis=1)], axis=1)
-        cumoff = np.where(route[act] >= 0, cumoff, np.inf)
-        sa = s[act]
-        # same-lane leader: the next entry after (lane, s), skipping the agent's own ghost
-        pos = np.searchsorted(key, lane[act] * KEY + sa, side="right")
-        lead = np.full(act.size, -1, dtype=np.int64)
-        lead_s = np.full(act.size, np.inf)
-        for _ in range(2):
-            okp = pos < m
-            pc = np.minimum(pos, m - 1)
-            same = okp & (e_lane[pc] == lane[act]) & (lead < 0)
-            own = same & (e_idx[pc] == act)
-            take = same & ~own
-            lead = np.where(take, e_idx[pc], lead)
-            lead_s = np.where(take, e_s[pc] - sa, lead_s)
-            pos = np.where(own, pos + 1, pos)
-        # otherwise the first agent on the next route lanes
-        first_pos = np.searchsorted(key, np.arange(nl + 1) * KEY, side="left")
-        fpc = np.minimum(first_pos, m - 1)
-        has = (first_pos < m) & (e_lane[fpc] == np.arange(nl + 1))
-        first_idx = np.where(has, e_idx[fpc], -1)
-        first_s = np.where(has, e_s[fpc], np.inf)
-        r_ahead = route[act, 1:]
-        f_idx = first_idx[r_ahead]
-        f_idx = np.where(f_idx == act[:, None], -1, f_idx)
-        f_dist = np.where(f_idx >= 0, cumoff[:, 1:] + first_s[r_ahead] - sa[:, None], np.inf)
-        kbest = np.argmin(f_dist, axis=1)
-        dbest = f_dist[np.arange(act.size), kbest]
-        use = (lead < 0) & np.isfinite(dbest)
-        lead = np.where(use, f_idx[np.arange(act.size), kbest], lead)
-        lead_s = np.where(use, dbest, lead_s)
+        skey, s_lane, s_s, s_idx = key[order], e_lane[order], e_s[order], e_idx[order]
+        m = skey.shape[0]
+        rank = np.empty(m, dtype=np.int64)
+        rank[order] = np.arange(m)
+        nxt = np.minimum(rank[:n] + 1, m - 1)
+        same = (s_lane[nxt] == lane) & (rank[:n] + 1 < m)
+        first_pos = np.minimum(np.searchsorted(skey, lane_ids), m - 1)
+        has = s_lane[first_pos] == np.arange(nl + 1)
+        first_idx = np.where(has, s_idx[first_pos], -1)
+        first_s = np.where(has, s_s[first_pos], np.inf)
+        first_s[pad] = np.inf
+        ahead = route[:, 1:]
+        f_dist = cache.cum[:, 1:] + first_s[ahead] - s[:, None]
+        kb = np.argmin(f_dist, axis=1)
+        d_route = f_dist[agents, kb]
+        lead = np.where(same, s_idx[nxt], np.where(np.isfinite(d_route), first_idx[ahead][agents, kb], -1))
+        lead_d = np.where(same, s_s[nxt] - s, d_route)
         la = np.maximum(lead, 0)
-        gap = np.where(lead >= 0, lead_s - 0.5 * (length[act] + length[la]), np.inf)
-        dv = np.where(lead >= 0, v[act] - v[la], 0.0)
+        gap = np.where(lead >= 0, lead_d - half_len - half_len[la], np.inf)
+        dv = v - v[la]
 
-        # ---- desired speed with anticipation of slower lanes ahead --------------------------
-        fac = np.where(is_cyc[act], 0.0, vfac[act])
-        lim_here = np.where(is_cyc[act], np.minimum(desired[act], tab.speed_limit[lane[act]]),
-                            fac * tab.speed_limit[lane[act]])  # fmt: skip
-        lim_ahead = np.where(is_cyc[act, None], np.minimum(desired[act, None], speed_limit[r_ahead]),
-                             fac[:, None] * speed_limit[r_ahead])  # fmt: skip
-        dist_ahead = np.maximum(cumoff[:, 1:] - sa[:, None], 0.0)
-        v_allow = np.sqrt(lim_ahead**2 + 2.0 * b_comf[act, None] * dist_ahead)
-        v0 = np.minimum(lim_here, np.min(np.where(r_ahead >= 0, v_allow, np.inf), axis=1))
+        # ---- desired speed, anticipating slower lanes ahead ---------------------------------
+        d_line = cache.cum[:, 1:] - s[:, None]  # [N, K-1] distance to the start of route lanes
+        v_allow = np.sqrt(cache.lim[:, 1:] ** 2 + 2.0 * b_comf[:, None] * np.maximum(d_line, 0.0))
+        v0 = np.minimum(cache.lim[:, 0], v_allow.min(axis=1))
+        start = (rng.random(n) < cfg.speed_dip_rate * dt) & (dip_until < now) & ~is_cyc
+        if start.any():
+            k = int(start.sum())
+            dip_until[start] = now + rng.uniform(*cfg.speed_dip_duration, k)
+            dip_factor[start] = rng.uniform(*cfg.speed_dip_factor, k)
+        v0 = np.maximum(np.where(dip_until >= now, v0 * dip_factor, v0), 0.1)
 
-        # ---- standing obstacles ahead: signals, stop lines, crosswalks -------------------
-        va = v[act]
-        d_line = cumoff[:, 1:] - sa[:, None]  # distance to the start of route lane k
-        red_k = red[t, r_ahead]
-        yel_k = yellow[t, r_ahead] & (d_line - 0.5 * length[act, None] > va[:, None] ** 2 / (2 * YELLOW_DECEL))  # fmt: skip
-        stop_k = stop_ctrl[r_ahead] & (released[act, None] != r_ahead)
-        # only the first stop-controlled lane ahead matters for stop lines
-        obst = np.where(red_k | yel_k | stop_k, d_line - 0.5 * length[act, None] - 0.5, np.inf)
-        # crosswalks with pedestrians (current lane included)
-        cs = conf_s[route[act]]  # [A, K, 2]
-        occ = occupied[t][conf_row[route[act]]] & np.isfinite(cs)
-        d_cw = cumoff[:, :, None] + cs - sa[:, None, None]
-        d_cw = np.where(occ & (d_cw > 0.5), d_cw - 0.5 * length[act, None, None] - 1.0, np.inf)
-        gap_obs = np.minimum(np.min(obst, axis=1), np.min(d_cw.reshape(act.size, -1), axis=1))
+        # ---- standing obstacles: red / yellow lights, stop lines, pedestrians --------------
+        must = red[t][ahead] | cache.stop[:, 1:] & (released[:, None] != ahead)
+        must |= yellow[t][ahead] & (d_line - half_len[:, None] > (v * v / (2 * YELLOW_DECEL))[:, None])
+        obst = np.where(must, d_line, np.inf).min(axis=1) - half_len - 0.5
+        d_cw = cache.cw - s[:, None]
+        d_cw = np.where(occ_pad[t][cache.cw_row] & (d_cw > 0.5), d_cw, np.inf).min(axis=1)
+        gap_obs = np.minimum(obst, d_cw - half_len - 1.0)
 
-        acc_lead = _idm(va, v0, gap, dv, a_max[act], b_comf[act], t_head[act], s0[act])
-        acc_obs = _idm(va, v0, gap_obs, va, a_max[act], b_comf[act], t_head[act], s0[act])
-        acc = np.clip(np.minimum(acc_lead, acc_obs), -MAX_DECEL, a_max[act])
+        # ---- IDM (the stronger of the leader and obstacle interaction terms) -----------------
+        s_l = s0 + np.maximum(0.0, v * t_head + v * dv / sqrt_ab2)
+        s_o = s0 + v * t_head + v * v / sqrt_ab2
+        inter = np.maximum(
+            np.where(np.isfinite(gap), (s_l / np.maximum(gap, 0.1)) ** 2, 0.0),
+            np.where(np.isfinite(gap_obs), (s_o / np.maximum(gap_obs, 0.1)) ** 2, 0.0),
+        )
+        free = np.maximum(a_max * (1.0 - (v / v0) ** 4), -b_comf)
+        acc = np.clip(free - a_max * inter, -MAX_DECEL, a_max)
 
         # ---- all-way stops: register stops, release first come first served --------------
-        nxt = route[act, 1]
-        at_line = stop_ctrl[nxt] & (d_line[:, 0] - 0.5 * length[act] < 3.0) & (va < 0.3)
-        newly = at_line & ~np.isfinite(stop_time[act])
-        stop_time[act[newly]] = now
-        waiting = act[np.isfinite(stop_time[act]) & (released[act] < 0) & stop_ctrl[nxt]
-                      & (now - stop_time[act] >= STOP_WAIT)]  # fmt: skip
-        if waiting.size:
-            on_conn = act[tab.is_connector[lane[act]]]
-            busy = np.concatenate([lane[on_conn][s[on_conn] < tab.length[lane[on_conn]] - 4.0],
-                                   released[act][released[act] >= 0]])  # fmt: skip
-            for i in waiting[np.argsort(stop_time[waiting], kind="stable")]:
-                c = route[i, 1]
-                if busy.size == 0 or not conflict[c, busy].any():
-                    released[i] = c
-                    busy = np.append(busy, c)
+        if any_stop:
+            nx1 = route[:, 1]
+            at_line = active & stop_ctrl[nx1] & (d_line[:, 0] - half_len < 3.0) & (v < 0.3)
+            stop_time = np.where(at_line & np.isinf(stop_time), now, stop_time)
+            waiting = np.flatnonzero(active & stop_ctrl[nx1] & (released != nx1)
+                                     & (now - stop_time >= STOP_WAIT))  # fmt: skip
+            if waiting.size:
+                on_conn = active & tab.is_connector[np.minimum(lane, nl - 1)] & (lane < pad)
+                on_conn &= s < 0.5 * lane_len[lane]  # past half-way it has cleared the crossing
+                busy = np.concatenate([lane[on_conn], released[released >= 0]])
+                for i in waiting[np.argsort(stop_time[waiting], kind="stable")]:
+                    c = nx1[i]
+                    if busy.size == 0 or not conflict[c, busy].any():
+                        released[i] = c
+                        busy = np.append(busy, c)
 
-        # ---- record this step -------------------------------------------------------------
-        p, hdg = tab.locate(lane[act], sa)
-        # lateral offset: lane-change blend plus cyclists' bias to the right
-        prog = np.where(lc_left[act] > 0, 1.0 - lc_left[act] / lc_total[act], 1.0)
-        blend = 1.0 - (3 * prog**2 - 2 * prog**3)
-        d = lc_d0[act] * blend + bias[act] * np.maximum(0.5 * tab.width[lane[act]] - 0.9, 0.0)
-        ddot = (d - prev_d[act]) / dt
-        nrm = np.stack([-np.sin(hdg), np.cos(hdg)], axis=1)
-        out_xy[t, act] = p + nrm * d[:, None]
-        out_h[t, act] = hdg + np.arctan2(ddot, np.maximum(va, 1.0))
-        prev_d[act] = d
-        out_v[t, act] = va
-        out_a[t, act] = acc
-        out_lane[t, act] = lane[act]
-        close = (lead >= 0) & (gap < 80.0)
-        out_leader[t, act] = np.where(close, lead, -1)
-        out_gap[t, act] = np.where(close, gap, np.inf)
-        out_active[t, act] = True
+        # ---- record this step ---------------------------------------------------------------
+        out_lane[t] = np.where(active, lane, -1)
+        out_s[t] = s
+        prog = np.where(lc_left > 0, 1.0 - lc_left / lc_total, 1.0)
+        out_d[t] = lc_d0 * (1.0 - prog * prog * (3.0 - 2.0 * prog)) + bias * cyc_off[lane]
+        out_v[t] = v
+        out_a[t] = acc
+        close = active & (lead >= 0) & (gap < 80.0)
+        out_leader[t] = np.where(close, lead, -1)
+        out_gap[t] = np.where(close, gap, np.inf)
 
         # ---- discretionary lane changes (few candidates per step) -------------------------
-        cand = act[(rng.random(act.size) < cfg.lane_change_rate * dt) & ~is_cyc[act]
-                   & ~tab.is_connector[lane[act]] & (lc_left[act] <= 0) & (va > 2.0)]  # fmt: skip
-        if cand.size:
-            n_lc += _lane_changes(
-                cand, act, acc_lead, lane, s, v, route, routes, tab, key, e_lane, e_s, e_idx,
-                piece_key, road_piece, length, vfac, a_max, b_comf, t_head, s0, lc_d0,
-                lc_left, lc_total, ghost_lane, ghost_off, rng,
+        lc_cand = np.flatnonzero(
+            (rng.random(n) < cfg.lane_change_rate * dt) & active & ~is_cyc & (lc_left <= 0)
+            & (v > 2.0)
+        )  # fmt: skip
+        if lc_cand.size:
+            lc_cand = lc_cand[~tab.is_connector[lane[lc_cand]]]
+        if lc_cand.size:
+            sel = _lane_changes(
+                lc_cand, acc, lane, s, v, tab, skey, s_lane, s_s, s_idx, piece_key, road_piece,
+                length, vfac, a_max, b_comf, t_head, s0, lc_d0, lc_left, lc_total, ghost_lane,
+                ghost_off, rng,
             )  # fmt: skip
+            if sel.size:
+                route[sel] = routes.walk(lane[sel])
+                refresh(sel)
+                n_lc += int(sel.size)
 
         # ---- integrate (ballistic), advance along the route ------------------------------
-        vn = np.maximum(va + acc * dt, 0.0)
-        stopping = (vn == 0.0) & (acc < 0)
-        ds = np.where(stopping, va**2 / (2.0 * np.maximum(-acc, 1e-6)), 0.5 * (va + vn) * dt)
-        s[act] = s[act] + np.minimum(ds, va * dt + 0.5 * a_max[act] * dt**2)
-        v[act] = vn
-        lc_left[act] = np.maximum(lc_left[act] - dt, 0.0)
-        ghost_lane[act] = np.where(lc_left[act] > 0.5 * lc_total[act], ghost_lane[act], -1)
-        for _ in range(2):
-            over = act[s[act] >= tab.length[lane[act]]]
-            if over.size == 0:
-                break
-            s[over] -= tab.length[lane[over]]
+        vn = np.maximum(v + acc * dt, 0.0)
+        ds = np.where((vn == 0.0) & (acc < 0), v * v / (2.0 * np.maximum(-acc, 1e-6)), 0.5 * (v + vn) * dt)
+        s = s + np.where(active, ds, 0.0)
+        v = vn
+        lc_left = np.maximum(lc_left - dt, 0.0)
+        ghost_lane = np.where(lc_left > 0.5 * lc_total, ghost_lane, -1)
+        over = np.flatnonzero(s >= lane_len[lane])
+        while over.size:
+            s[over] -= lane_len[lane[over]]
             route[over, :-1] = route[over, 1:]
             route[over, -1] = routes.next(route[over, -2])
-            lane[over] = route[over, 0]
-            ghost_lane[over] = -1
-            gone = over[lane[over] < 0]
+            new = route[over, 0]
+            gone = over[new < 0]
+            lane[over] = np.where(new < 0, pad, new)
             active[gone] = False
-            exited[gone] = True
-            entered = over[lane[over] >= 0]
-            hit = entered[released[entered] == lane[entered]]
-            released[hit] = -1
+            s[gone] = 0.0
+            ghost_lane[over] = -1
+            ent = over[new >= 0]
+            hit = ent[released[ent] == lane[ent]]
+            released[hit] = -2
             stop_time[hit] = np.inf
-            act = np.flatnonzero(active)
+            refresh(over)
+            over = over[s[over] >= lane_len[lane[over]]]
 
-    vel = np.zeros((steps, n, 2))
-    fin = np.isfinite(out_xy[..., 0])
-    vel[..., 0] = np.where(fin, out_v * np.cos(out_h), 0.0)
-    vel[..., 1] = np.where(fin, out_v * np.sin(out_h), 0.0)
-    del idx
+    # ---- positions and headings of every recorded state at once ----------------------------
+    valid = out_lane >= 0
+    li = np.where(valid, out_lane, 0)
+    xy, hdg = tab.locate(li.reshape(-1), out_s.reshape(-1))
+    xy = xy.reshape(steps, n, 2)
+    hdg = hdg.reshape(steps, n)
+    nrm = np.stack([-np.sin(hdg), np.cos(hdg)], axis=-1)
+    xy = xy + nrm * out_d[..., None]
+    ddot = np.zeros((steps, n))
+    ddot[1:] = np.diff(out_d, axis=0) / dt
+    ddot[1:] = np.where(valid[1:] & valid[:-1], ddot[1:], 0.0)
+    hdg = hdg + np.arctan2(ddot, np.maximum(out_v, 1.0))
+    xy = np.where(valid[..., None], xy, np.nan)
+    vel = np.stack([out_v * np.cos(hdg), out_v * np.sin(hdg)], axis=-1)
+    vel = np.where(valid[..., None], vel, 0.0)
     return TrafficSim(
-        xy=out_xy, heading=out_h, vel=vel, speed=out_v, accel=out_a, lane=out_lane,
-        leader=out_leader, gap=out_gap, active=out_active, is_cyclist=is_cyc,
+        xy=xy, heading=hdg, vel=vel, speed=out_v, accel=out_a, lane=out_lane,
+        leader=out_leader, gap=out_gap, active=valid, is_cyclist=is_cyc,
         length=length.astype(np.float32), width=width.astype(np.float32),
         height=height.astype(np.float32), lane_changes=n_lc,
     )  # fmt: skip
 
 
 def _lane_changes(
-    cand: I64, act: I64, acc_lead: F64, lane: I64, s: F64, v: F64, route: I64, routes: _Routes,
-    tab: LaneTable, key: F64, e_lane: I64, e_s: F64, e_idx: I64, piece_key: F64, road_piece: I64,
-    length: F64, vfac: F64, a_max: F64, b_comf: F64, t_head: F64, s0: F64, lc_d0: F64,
-    lc_left: F64, lc_total: F64, ghost_lane: I64, ghost_off: F64, rng: np.random.Generator,
-) -> int:  # fmt: skip
-    """MOBIL-style discretionary lane changes for the candidate agents (in place)."""
+    cand: I64, acc: F64, lane: I64, s: F64, v: F64, tab: LaneTable, key: F64, e_lane: I64,
+    e_s: F64, e_idx: I64, piece_key: F64, road_piece: I64, length: F64, vfac: F64,
+    a_max: F64, b_comf: F64, t_head: F64, s0: F64, lc_d0: F64, lc_left: F64, lc_total: F64,
+    ghost_lane: I64, ghost_off: F64, rng: np.random.Generator,
+) -> I64:  # fmt: skip
+    """MOBIL-style discretionary lane changes of the candidates (state updated in place).
+
+    Returns the agents that changed lane (their routes must be redrawn by the caller).
+    """
     m = key.shape[0]
-    pos_in_act = np.searchsorted(act, cand)
-    a_cur = acc_lead[pos_in_act]
+    a_cur = acc[cand]
     cl = lane[cand]
     go_left = rng.random(cand.size) < 0.5
     left_ok, right_ok = tab.left_line[cl] >= 0, tab.right_line[cl] >= 0
@@ -485,7 +519,7 @@ def _lane_changes(
     do = ok & safe & (incentive > 0.3)
     sel = cand[do]
     if sel.size == 0:
-        return 0
+        return sel
     new_lane = tl[do]
     ghost_lane[sel] = lane[sel]
     ghost_off[sel] = s[sel] - ts[do]
@@ -496,8 +530,7 @@ def _lane_changes(
     lc_total[sel] = dur
     lane[sel] = new_lane
     s[sel] = ts[do]
-    route[sel] = routes.walk(new_lane)
-    return int(sel.size)
+    return sel
 
 
 def _connector_conflicts(net: RoadNetwork) -> B:

@@ -1,0 +1,376 @@
+"""Scenario proto <-> Scenario: the real sample, fast path == generic path, round trips."""
+
+from __future__ import annotations
+
+import struct
+from collections import Counter
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from womd_helpers import assert_features_equal, assert_scenarios_equal
+from womd_io import codec
+from womd_io.codec import (
+    FULL_PRESENCE,
+    SHORT_INVALID_PRESENCE,
+    DecodeError,
+    decode_scenario,
+    decode_scenario_columns,
+    decode_scenario_generic,
+    default_presence,
+    scenario_from_proto,
+    scenario_to_proto,
+)
+from womd_io.columns import MapColumns
+from womd_io.proto import scenario_pb2
+from womd_io.scenario import (
+    BoundarySegment,
+    LaneNeighbor,
+    MapFeature,
+    MapFeatureKind,
+    ObjectType,
+    Scenario,
+    SignalStates,
+    Tracks,
+)
+
+# ---------------------------------------------------------------------------- real sample
+
+
+@pytest.fixture(scope="module")
+def sample(sample_payload: bytes) -> Scenario:
+    return decode_scenario(sample_payload)
+
+
+def test_real_sample_counts(sample: Scenario) -> None:
+    s = sample
+    assert s.scenario_id == "637f20cafde22ff8"
+    assert s.num_steps == 91 and s.current_time_index == 10 and s.sdc_track_index == 82
+    assert s.tracks.num_tracks == 83
+    assert Counter(s.tracks.object_type.tolist()) == {
+        ObjectType.VEHICLE: 70, ObjectType.PEDESTRIAN: 10, ObjectType.CYCLIST: 3
+    }  # fmt: skip
+    assert len(s.map_features) == 301
+    assert Counter(f.kind.name for f in s.map_features) == {
+        "LANE": 199, "ROAD_LINE": 59, "ROAD_EDGE": 28, "STOP_SIGN": 8, "CROSSWALK": 4, "SPEED_BUMP": 3
+    }  # fmt: skip
+    assert s.num_dynamic_map_states == 91
+    assert len(s.signal_states) == 91 * 12
+    assert s.tracks_to_predict.tolist() == [72, 43, 42]
+    assert s.tracks_to_predict_difficulty.tolist() == [1, 1, 2]
+    assert s.objects_of_interest.tolist() == []
+    assert int(s.tracks.valid.sum()) == 7553 - 2877 - 80
+    assert sum(f.points.shape[0] for f in s.map_features) == 10135 + 4182 + 5279 + 16 + 16 + 8
+
+
+def test_real_sample_spot_values(sample: Scenario) -> None:
+    tr = sample.tracks
+    assert tr.center_x[0, 10] == -7792.00341796875
+    assert tr.center_y[0, 10] == -6685.171875
+    assert tr.center_z[0, 10] == pytest.approx(-184.5689706293688)
+    assert tr.length[0, 10] == np.float32(4.776679039001465)
+    assert tr.heading[0, 10] == np.float32(-1.5452821254730225)
+    assert tr.valid[0, 10]
+    assert sample.timestamps_seconds[:3].tolist() == [0.0, 0.10002, 0.20004]
+    ss = sample.signal_states
+    assert (ss.step[:12] == 0).all() and ss.lane_id[:3].tolist() == [431, 432, 443]
+    assert ss.state[2] == 4  # LANE_STATE_STOP
+    assert ss.stop_point[0].tolist() == [
+        -7811.1817935320987,
+        -6717.7573872755256,
+        -185.15017390612329,
+    ]
+    stop = next(f for f in sample.map_features if f.id == 594)
+    assert stop.kind == MapFeatureKind.STOP_SIGN and stop.controlled_lanes == (213, 212, 211, 210)
+    assert stop.points.tolist() == [[-7884.1124340439, -6739.4958825923331, -182.66587433825791]]
+    lane = next(
+        f for f in sample.map_features if f.kind == MapFeatureKind.LANE and f.left_neighbors
+    )
+    nb = lane.left_neighbors[0]
+    assert isinstance(nb, LaneNeighbor) and isinstance(nb.boundaries[0], BoundarySegment)
+
+
+def test_fast_path_taken_and_equal_to_generic(sample_payload: bytes, sample: Scenario) -> None:
+    scn, cols = codec._fast_decode(sample_payload)  # raises _Fallback if the fast path bailed out
+    assert isinstance(cols, MapColumns) and len(cols) == 301
+    fast = replace(scn, map_features=cols.to_features())
+    generic = decode_scenario_generic(sample_payload)
+    assert_scenarios_equal(fast, generic)
+    assert_scenarios_equal(sample, generic)
+    assert generic.tracks.present is not None
+    assert set(np.unique(generic.tracks.present).tolist()) == {
+        FULL_PRESENCE,
+        SHORT_INVALID_PRESENCE,
+    }
+
+
+def test_decode_scenario_columns_matches(sample_payload: bytes, sample: Scenario) -> None:
+    scn, cols = decode_scenario_columns(sample_payload)
+    assert scn.map_features == ()
+    assert_scenarios_equal(replace(scn, map_features=cols.to_features()), sample)
+    again = MapColumns.from_features(sample.map_features).to_features()
+    for a, b in zip(again, sample.map_features, strict=True):
+        assert_features_equal(a, b)
+
+
+def test_round_trip_real_sample_bytes_identical(sample_payload: bytes, sample: Scenario) -> None:
+    original = scenario_pb2.Scenario.FromString(sample_payload)
+    rebuilt = scenario_to_proto(sample)
+    assert rebuilt == original
+    assert rebuilt.SerializeToString() == sample_payload
+
+
+def test_lidar_and_camera_fields_are_ignored(sample_payload: bytes, sample: Scenario) -> None:
+    # validation/training records may carry compressed lidar (12) and camera tokens (13)
+    extra = ld(12, ld(1, b"\x00" * 300)) + ld(13, ld(1, b"token"))
+    payload = ld(12, b"x" * 200) + sample_payload + extra  # unknown fields anywhere at top level
+    assert_scenarios_equal(decode_scenario(payload), sample)
+    codec._fast_decode(payload)  # still the fast path
+    rebuilt = scenario_to_proto(decode_scenario(payload))
+    with_lidar = scenario_pb2.Scenario.FromString(payload)
+    with_lidar.DiscardUnknownFields()
+    assert rebuilt == with_lidar
+
+
+def test_test_split_like_eleven_steps(sample: Scenario) -> None:
+    t = 11
+    tr = sample.tracks
+    short_tracks = Tracks(
+        object_id=tr.object_id,
+        object_type=tr.object_type,
+        **{n: getattr(tr, n)[:, :t] for n in codec.STATE_FIELDS},
+        present=tr.present[:, :t],  # type: ignore[index]
+    )
+    keep = sample.signal_states.step < t
+    ss = sample.signal_states
+    short = replace(
+        sample,
+        timestamps_seconds=sample.timestamps_seconds[:t],
+        tracks=short_tracks,
+        signal_states=SignalStates(
+            ss.step[keep], ss.lane_id[keep], ss.state[keep], ss.stop_point[keep]
+        ),
+        num_dynamic_map_states=t,
+    )
+    payload = scenario_to_proto(short).SerializeToString()
+    back = decode_scenario(payload)
+    assert back.num_steps == 11 and back.tracks.center_x.shape == (83, 11)
+    assert_scenarios_equal(back, short)
+    assert_scenarios_equal(back, decode_scenario_generic(payload))
+
+
+def test_undecodable_payload() -> None:
+    for bad in (b"\xff\xff\xff\xff", b"\x12\x50abc", b"\x0b\x01"):
+        with pytest.raises(DecodeError, match="undecodable Scenario proto"):
+            decode_scenario(bad)
+
+
+def test_track_state_count_mismatch_is_an_error() -> None:
+    payload = f64(1, 0.0) + f64(1, 0.1) + ld(2, vint(1, 5) + ld(3, f64(2, 1.0)))
+    with pytest.raises(DecodeError, match=r"track 0 \(id 5\) has 1 states but the scenario has 2"):
+        decode_scenario(payload)
+
+
+# ---------------------------------------------------------------------------- hand-made wire
+
+
+def varint(n: int) -> bytes:
+    n &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def key(f: int, wt: int) -> bytes:
+    return varint((f << 3) | wt)
+
+
+def f64(f: int, v: float) -> bytes:
+    return key(f, 1) + struct.pack("<d", v)
+
+
+def f32(f: int, v: float) -> bytes:
+    return key(f, 5) + struct.pack("<f", v)
+
+
+def vint(f: int, v: int) -> bytes:
+    return key(f, 0) + varint(v)
+
+
+def ld(f: int, body: bytes) -> bytes:
+    return key(f, 2) + varint(len(body)) + body
+
+
+def point(x: float, y: float, z: float | None = None) -> bytes:
+    return f64(1, x) + f64(2, y) + (b"" if z is None else f64(3, z))
+
+
+def test_non_canonical_wire_falls_back_or_matches() -> None:
+    """Orders, duplicates, missing fields, interleaving and long messages the serializers
+    never write: the fast decoder must agree with upb on every one."""
+    states_a = [
+        # reversed field order
+        vint(11, 1) + f32(10, 0.5) + f32(9, 1.5) + f32(8, 0.25) + f32(7, 1.0) + f32(6, 2.0)
+        + f32(5, 4.0) + f64(4, 3.0) + f64(3, 2.0) + f64(2, 1.0),
+        # duplicated center_x (last wins), no valid
+        f64(2, 9.0) + f64(2, 7.0),
+        # empty state
+        b"",
+    ]  # fmt: skip
+    states_b = [f64(4, -0.5) + vint(11, 0), f64(2, 1.0) + vint(11, 1), f64(3, 2.0)]
+    track_a = vint(1, 7) + vint(2, 1) + b"".join(ld(3, s) for s in states_a)
+    track_b = b"".join(ld(3, s) for s in states_b) + vint(2, 2) + vint(1, 8)  # ids after states
+    lane = (
+        f64(1, 25.0) + vint(2, 2) + vint(3, 1)
+        + ld(8, point(1, 2, 3)) + ld(9, varint(11) + varint(12))  # entry lanes between points
+        + ld(8, point(4, 5))  # point without z
+        + ld(11, vint(1, 13) + vint(2, 0) + vint(3, 4) + ld(6, vint(1, 0) + vint(2, 4) + vint(3, 99)))
+        + ld(14, vint(1, 0) + vint(2, 3) + vint(3, 98) + vint(4, 1))
+    )  # fmt: skip
+    long_line = vint(1, 3) + b"".join(ld(2, point(i, i, i)) for i in range(10))
+    crosswalk = b"".join(ld(1, point(i, -i, 0)) for i in range(4))
+    stop = vint(1, 21) + vint(1, 22) + ld(2, point(7, 8, 9))
+    feats = [
+        ld(8, vint(1, 21) + ld(3, lane)),
+        ld(8, vint(1, 30) + ld(4, long_line)),
+        ld(8, vint(1, 31) + ld(8, crosswalk)),
+        ld(8, vint(1, 32) + ld(7, stop)),
+        ld(8, vint(1, 33) + ld(7, vint(1, 21))),  # stop sign without a position
+        ld(8, vint(1, 34) + ld(10, b"")),  # empty driveway
+    ]
+    dms = [ld(7, ld(1, vint(1, 21) + vint(2, 6) + ld(3, point(1, 1, 1)))), ld(7, b""), ld(7, b"")]
+    payload = (
+        ld(5, b"abc") + f64(1, 0.0) + f64(1, 0.1) + f64(1, 0.2) + vint(10, 1) + vint(6, 1)
+        + ld(2, track_a) + ld(2, track_b) + b"".join(feats) + b"".join(dms)
+        + vint(4, 8) + ld(11, vint(1, 1) + vint(2, 2)) + vint(6, (1 << 64) - 1)  # sdc -1, last wins
+    )  # fmt: skip
+    fast = decode_scenario(payload)
+    generic = decode_scenario_generic(payload)
+    assert_scenarios_equal(fast, generic)
+    assert generic.sdc_track_index == -1 and generic.objects_of_interest.tolist() == [8]
+    assert generic.tracks.center_x[0].tolist() == [1.0, 7.0, 0.0]
+    assert generic.tracks.object_id.tolist() == [7, 8]
+    assert generic.map_features[0].entry_lanes == (11, 12)
+    assert generic.map_features[0].points.tolist() == [[1, 2, 3], [4, 5, 0]]
+    assert generic.map_features[4].points.shape == (0, 3)
+    # a variant the fast path accepts (no interleaving, canonical points) is taken fast
+    payload2 = payload.replace(feats[0], b"")
+    codec._fast_decode(payload2)
+    assert_scenarios_equal(decode_scenario(payload2), decode_scenario_generic(payload2))
+
+
+def test_long_sub_messages_fall_back() -> None:
+    big_state = f64(2, 1.0) + b"".join(f32(5, float(i)) for i in range(30))  # > 127 bytes
+    payload = f64(1, 0.0) + ld(2, vint(1, 1) + ld(3, big_state))
+    assert len(big_state) > 127
+    assert_scenarios_equal(decode_scenario(payload), decode_scenario_generic(payload))
+    assert decode_scenario(payload).tracks.length[0, 0] == np.float32(29.0)
+
+
+# ---------------------------------------------------------------------------- random scenes
+
+
+@st.composite
+def scenarios(draw: st.DrawFn) -> Scenario:
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    n = draw(st.integers(0, 5))
+    t = draw(st.sampled_from([1, 11, 91]))
+    valid = rng.random((n, t)) < 0.7
+    big = rng.normal(0, 5000, (3, n, t)) * valid
+    small = (rng.normal(0, 3, (6, n, t)) * valid).astype(np.float32)
+    if n:
+        small[:, 0, 0] = 0.0  # some zero-valued fields of valid states
+    tracks = Tracks(
+        object_id=rng.integers(-5, 2**31 - 1, n),
+        object_type=rng.integers(0, 5, n).astype(np.int8),
+        center_x=big[0], center_y=big[1], center_z=big[2],
+        length=small[0], width=small[1], height=small[2],
+        heading=small[3], velocity_x=small[4], velocity_y=small[5],
+        valid=valid,
+    )  # fmt: skip
+    feats = []
+    for _ in range(draw(st.integers(0, 6))):
+        kind = MapFeatureKind(draw(st.sampled_from([int(k) for k in MapFeatureKind])))
+        p = 1 if kind == MapFeatureKind.STOP_SIGN else int(rng.integers(0, 40))
+        pts = rng.normal(0, 3000, (p, 3))
+        extra: dict = {}
+        if kind == MapFeatureKind.LANE:
+            seg = BoundarySegment(0, int(rng.integers(0, 9)), int(rng.integers(0, 99)), 2)
+            extra = dict(
+                lane_type=int(rng.integers(0, 4)),
+                speed_limit_mph=float(rng.integers(0, 70)),
+                interpolating=bool(rng.random() < 0.5),
+                entry_lanes=tuple(int(x) for x in rng.integers(0, 2**40, int(rng.integers(0, 3)))),
+                exit_lanes=(1, 2),
+                left_neighbors=(LaneNeighbor(5, 0, 3, 1, 4, (seg, seg)),),
+                right_boundaries=(seg,),
+            )
+        elif kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
+            extra = dict(line_type=int(rng.integers(0, 3)))
+        elif kind == MapFeatureKind.STOP_SIGN:
+            extra = dict(controlled_lanes=(3, 4))
+        feats.append(MapFeature(id=int(rng.integers(0, 2**40)), kind=kind, points=pts, **extra))
+    s = int(rng.integers(0, 4))
+    steps = np.sort(rng.integers(0, t, s)).astype(np.int32)
+    k = min(n, 2)
+    return Scenario(
+        scenario_id=draw(st.text("0123456789abcdef", min_size=0, max_size=16)),
+        timestamps_seconds=np.arange(t) * 0.1,
+        current_time_index=min(10, t - 1),
+        sdc_track_index=n - 1,
+        tracks=tracks,
+        map_features=tuple(feats),
+        signal_states=SignalStates(
+            step=steps,
+            lane_id=rng.integers(0, 1000, s),
+            state=rng.integers(0, 9, s).astype(np.int8),
+            stop_point=rng.normal(0, 100, (s, 3)),
+        ),
+        num_dynamic_map_states=t,
+        tracks_to_predict=np.arange(k, dtype=np.int32),
+        tracks_to_predict_difficulty=np.full(k, 1, np.int8),
+        objects_of_interest=tracks.object_id[:k].astype(np.int32),
+    )
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scn=scenarios())
+def test_random_round_trip(scn: Scenario) -> None:
+    payload = scenario_to_proto(scn).SerializeToString()
+    fast = decode_scenario(payload)
+    assert_scenarios_equal(fast, decode_scenario_generic(payload))
+    assert_scenarios_equal(fast, scn, check_present=False)
+    tr = scn.tracks
+    expected = default_presence(
+        tr.valid, *(getattr(tr, n) for n in codec.STATE_FIELDS if n != "valid")
+    )
+    np.testing.assert_array_equal(fast.tracks.present, expected)
+    assert scenario_to_proto(fast) == scenario_pb2.Scenario.FromString(payload)
+    assert scenario_from_proto(scenario_to_proto(fast)).scenario_id == scn.scenario_id
+
+
+def test_signals_enums_and_ints_edge_cases() -> None:
+    canonical = ld(1, vint(1, 2**40) + vint(2, 6) + ld(3, point(1, 2, 3)))
+    negative = ld(1, vint(1, -5) + vint(2, 8) + ld(3, point(4, 5, 6)))
+    base = f64(1, 0.0) + ld(2, vint(1, -3) + vint(2, 3) + ld(3, f64(2, 1.0)))
+    payload = base + ld(7, canonical + negative)
+    codec._fast_decode(payload)  # canonical lane states (10-byte negative varint too): fast path
+    fast, generic = decode_scenario(payload), decode_scenario_generic(payload)
+    assert_scenarios_equal(fast, generic)
+    assert fast.signal_states.lane_id.tolist() == [2**40, -5]
+    assert fast.signal_states.state.tolist() == [6, 8]
+    assert fast.tracks.object_id.tolist() == [-3]
+    # out-of-range enum values (closed proto2 enums: upb reads the default) and a lane state
+    # without a stop point: the fast path must agree with upb
+    odd = ld(1, vint(1, 7) + vint(2, 9)) + ld(1, vint(2, 1) + vint(1, 8))
+    for p in (base + ld(7, odd), f64(1, 0.0) + ld(2, vint(1, 1) + vint(2, 9) + ld(3, b""))):
+        assert_scenarios_equal(decode_scenario(p), decode_scenario_generic(p))
+    assert decode_scenario(base + ld(7, odd)).signal_states.state.tolist() == [0, 1]

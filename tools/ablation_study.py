@@ -1,0 +1,317 @@
+"""Synthetic accuracy study: constant velocity vs the SparScene variants, and the graph sweeps.
+
+On one fixed synthetic split (training scenes from ``--data-seed``, held-out scenes from another
+seed stream, see :func:`sparmodel.demo.synthesise_split`) this trains, for the same number of
+optimiser steps (= the same epochs, as the paper's ablations use the same schedule for every
+variant), with the demo's CPU loop (:func:`sparmodel.demo.train_for_budget`):
+
+* ``variants``: ``AL+G2``, ``AL+G12`` and ``full`` at radius 30 m / ``OFF`` over ``--seeds``;
+  constant velocity is scored once (it has no seed);
+* ``radius``: ``full`` at A2L radius 5 / 10 / 30 / 50 m with ``OFF`` (paper Fig. "Number of edges
+  against A2L radius");
+* ``strategy``: ``full`` with ``F``, ``FFF``, ``O``, ``OF``, ``OFF``, ``OOO`` at 10 m (paper
+  Fig. "... against lane topology search strategy");
+
+and reports minADE / minFDE / miss rate at 3 / 5 / 8 s (WOMD official definitions,
+:mod:`sparmodel.metrics`, exact ground truth from the Parquet scenes) and, for every graph
+config, the mean edges per held-out scene of each relation (:func:`scenegraph.stats.edge_counts`).
+
+Results are appended run by run to ``--out`` (JSON; a rerun skips finished runs), and
+``--markdown`` prints the tables that ``docs/results.md`` quotes.
+
+Example (what docs/results.md reports)::
+
+    uv run python tools/ablation_study.py --work runs/ablation --steps 600 --seeds 0 1 2 \
+        --parts variants radius strategy --out docs/results_ablation.json --markdown
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+VARIANTS = ("AL+G2", "AL+G12", "full")
+RADII = (5.0, 10.0, 30.0, 50.0)
+STRATEGIES = ("F", "FFF", "O", "OF", "OFF", "OOO")
+RELATIONS = ("L2L_F", "L2L_O", "A2L", "L2A", "A2A")
+
+
+def _metrics_dict(mm: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for r in mm.by_horizon:
+        out[f"{r.horizon_s}s"] = {
+            "min_ade": r.min_ade, "min_fde": r.min_fde, "miss_rate": r.miss_rate,
+            "objects": r.num_objects,
+        }  # fmt: skip
+    a = mm.average
+    out["mean"] = {"min_ade": a.min_ade, "min_fde": a.min_fde, "miss_rate": a.miss_rate}
+    out["by_type_8s"] = {
+        r.object_type: {"min_fde": r.min_fde, "objects": r.num_objects}
+        for r in mm.rows
+        if r.horizon_s == 8
+    }
+    return out
+
+
+def _load(path: Path) -> dict[str, Any]:
+    if path.exists():
+        return json.loads(path.read_text())
+    return {"runs": {}, "edges": {}, "cv": None, "setup": {}}
+
+
+def _save(path: Path, data: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v)}")
+
+
+def run_key(variant: str, radius: float, strategy: str, seed: int) -> str:
+    return f"{variant}|r={radius:g}|{strategy}|seed={seed}"
+
+
+def plan(parts: list[str], seeds: list[int]) -> list[tuple[str, float, str, int]]:
+    """The (variant, radius, strategy, seed) runs of ``parts``, without duplicates, in order."""
+    runs: list[tuple[str, float, str, int]] = []
+    if "variants" in parts:
+        runs += [(v, 30.0, "OFF", s) for s in seeds for v in VARIANTS]
+    if "radius" in parts:
+        runs += [("full", r, "OFF", seeds[0]) for r in RADII]
+    if "strategy" in parts:
+        runs += [("full", 10.0, st, seeds[0]) for st in STRATEGIES]
+    seen: set[tuple[str, float, str, int]] = set()
+    out = []
+    for r in runs:
+        if r not in seen:
+            seen.add(r)
+            out.append(r)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--work", type=Path, default=Path("runs/ablation"), help="data + caches")
+    ap.add_argument("--train-scenes", type=int, default=240)
+    ap.add_argument("--heldout-scenes", type=int, default=60)
+    ap.add_argument("--data-seed", type=int, default=0)
+    ap.add_argument("--synth-preset", default="womd")
+    ap.add_argument("--steps", type=int, default=600, help="optimiser steps per run")
+    ap.add_argument("--batch-scenes", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--preset", default="cpu-small", help="ModelConfig preset")
+    ap.add_argument("--overrides", default="{}", help="ModelConfig overrides as JSON")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--parts", nargs="+", default=["variants", "radius", "strategy"],
+                    choices=["variants", "radius", "strategy"])  # fmt: skip
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--out", type=Path, default=Path("docs/results_ablation.json"))
+    ap.add_argument("--markdown", action="store_true", help="print the result tables")
+    ap.add_argument("--only-markdown", action="store_true", help="print tables, train nothing")
+    args = ap.parse_args(argv)
+
+    data = _load(args.out)
+    if args.only_markdown:
+        print(markdown(data))
+        return 0
+
+    import torch
+    from scenegraph.collate import collate
+    from scenegraph.config import GraphConfig
+    from scenegraph.stats import COLUMNS, edge_counts
+    from sparmodel.config import ModelConfig
+    from sparmodel.demo import (
+        BudgetConfig,
+        convert_shards,
+        load_graphs,
+        predict_all,
+        read_parquet_scenarios,
+        synthesise_split,
+        train_for_budget,
+    )
+    from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    work: Path = args.work
+    pq_train, pq_held = work / "parquet" / "train", work / "parquet" / "heldout"
+    if not (pq_held / "manifest.json").exists() or not (pq_train / "manifest.json").exists():
+        t0 = time.perf_counter()
+        tr, he = synthesise_split(
+            work / "synthetic", args.train_scenes, args.heldout_scenes, args.data_seed,
+            args.synth_preset,
+        )  # fmt: skip
+        convert_shards(tr, pq_train)
+        convert_shards(he, pq_held)
+        print(f"data: {len(tr)} + {len(he)} shards in {time.perf_counter() - t0:.0f} s", flush=True)
+    scenarios = read_parquet_scenarios(pq_held)
+    setup = {
+        "train_scenes": args.train_scenes, "heldout_scenes": len(scenarios),
+        "data_seed": args.data_seed, "synth_preset": args.synth_preset, "steps": args.steps,
+        "batch_scenes": args.batch_scenes, "lr": args.lr, "preset": args.preset,
+        "overrides": json.loads(args.overrides), "threads": torch.get_num_threads(),
+    }  # fmt: skip
+    if data.get("setup") and {k: data["setup"].get(k) for k in setup if k != "threads"} != {
+        k: v for k, v in setup.items() if k != "threads"
+    }:
+        print(f"{args.out} holds runs of another setup; use another --out", file=sys.stderr)
+        return 2
+    data["setup"] = setup
+    if data.get("cv") is None:
+        data["cv"] = _metrics_dict(evaluate_constant_velocity(scenarios, with_map=False))
+        _save(args.out, data)
+
+    graphs: dict[tuple[float, str], tuple[list[Any], list[Any]]] = {}
+
+    def get_graphs(radius: float, strategy: str) -> tuple[list[Any], list[Any]]:
+        key = (radius, strategy)
+        if key not in graphs:
+            graphs.clear()  # keep one config in memory
+            gcfg = GraphConfig.preset("paper", radius=radius, strategy=strategy)
+            t0 = time.perf_counter()
+            g_tr = load_graphs(pq_train, work / "graphs" / "train", gcfg)
+            g_he = load_graphs(pq_held, work / "graphs" / "heldout", gcfg)
+            ekey = f"r={radius:g}|{strategy}"
+            if ekey not in data["edges"]:
+                counts = edge_counts(collate(g_he)).mean(axis=0)
+                data["edges"][ekey] = {c: float(v) for c, v in zip(COLUMNS, counts, strict=True)}
+                _save(args.out, data)
+            print(f"graphs {gcfg.describe()}: {time.perf_counter() - t0:.0f} s", flush=True)
+            graphs[key] = (g_tr, g_he)
+        return graphs[key]
+
+    overrides = json.loads(args.overrides)
+    todo = plan(args.parts, args.seeds)
+    for k, (variant, radius, strategy, seed) in enumerate(todo):
+        key = run_key(variant, radius, strategy, seed)
+        if key in data["runs"]:
+            continue
+        g_tr, g_he = get_graphs(radius, strategy)
+        mcfg = ModelConfig.preset(args.preset, variant=variant, **overrides)
+        budget = BudgetConfig(
+            seconds=1e9, max_steps=args.steps, batch_scenes=args.batch_scenes, lr=args.lr,
+            seed=seed, val_points=0,
+        )  # fmt: skip
+        t0 = time.perf_counter()
+        model, hist = train_for_budget(mcfg, g_tr, budget)
+        train_s = time.perf_counter() - t0
+        mm = evaluate_predictions(predict_all(model, g_he, 8), scenarios, with_map=False)
+        rec = {
+            "variant": variant, "radius": radius, "strategy": strategy, "seed": seed,
+            "train_s": train_s, "steps": len(hist.step), "epochs": hist.epochs,
+            "final_loss": float(np.mean(hist.loss[-20:])), "metrics": _metrics_dict(mm),
+        }  # fmt: skip
+        data["runs"][key] = rec
+        _save(args.out, data)
+        print(
+            f"[{k + 1}/{len(todo)}] {key}: minFDE@8s {rec['metrics']['8s']['min_fde']:.3f} m "
+            f"(CV {data['cv']['8s']['min_fde']:.3f}) in {train_s:.0f} s", flush=True,
+        )  # fmt: skip
+    if args.markdown:
+        print(markdown(data))
+    return 0
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _mean_std(values: list[float]) -> str:
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return "-"
+    if v.size == 1:
+        return f"{v[0]:.3f}"
+    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """The result tables (Markdown) of a results JSON."""
+    runs = list(data.get("runs", {}).values())
+    cv = data.get("cv")
+    lines: list[str] = []
+    hz = ("3s", "5s", "8s")
+    head = "| predictor | seeds | " + " | ".join(
+        f"minADE@{h} | minFDE@{h} | MR@{h}" for h in hz
+    ) + " |"
+    lines += ["### Variants (radius 30 m, OFF), mean ± sample std over seeds", "", head,
+              "|" + "---|" * (2 + 3 * len(hz))]  # fmt: skip
+    if cv is not None:
+        cells = " | ".join(
+            f"{cv[h]['min_ade']:.3f} | {cv[h]['min_fde']:.3f} | {cv[h]['miss_rate']:.3f}"
+            for h in hz
+        )
+        lines.append(f"| constant velocity | - | {cells} |")
+    for v in VARIANTS:
+        sel = [r for r in runs if r["variant"] == v and r["radius"] == 30.0
+               and r["strategy"] == "OFF"]  # fmt: skip
+        if not sel:
+            continue
+        cells = " | ".join(
+            " | ".join(_mean_std([r["metrics"][h][m] for r in sel])
+                       for m in ("min_ade", "min_fde", "miss_rate"))
+            for h in hz
+        )  # fmt: skip
+        seeds = ",".join(str(r["seed"]) for r in sel)
+        lines.append(f"| {v} | {seeds} | {cells} |")
+    lines.append("")
+    per_seed = [r for r in runs if r["radius"] == 30.0 and r["strategy"] == "OFF"]
+    if per_seed:
+        lines += ["Per seed minFDE@8s (m):", "", "| seed | " + " | ".join(VARIANTS) + " |",
+                  "|---|" + "---|" * len(VARIANTS)]  # fmt: skip
+        for s in sorted({r["seed"] for r in per_seed}):
+            row = []
+            for v in VARIANTS:
+                m = [r for r in per_seed if r["seed"] == s and r["variant"] == v]
+                row.append(f"{m[0]['metrics']['8s']['min_fde']:.3f}" if m else "-")
+            lines.append(f"| {s} | " + " | ".join(row) + " |")
+        lines.append("")
+    edges = data.get("edges", {})
+
+    def sweep(title: str, keys: list[tuple[float, str]], label: str) -> None:
+        rows = []
+        for radius, st in keys:
+            ek = f"r={radius:g}|{st}"
+            rr = [r for r in runs if r["variant"] == "full" and r["radius"] == radius
+                  and r["strategy"] == st]  # fmt: skip
+            e = edges.get(ek)
+            if e is None and not rr:
+                continue
+            ecells = " | ".join(f"{e[c]:.0f}" if e else "-" for c in RELATIONS)
+            fde = _mean_std([r["metrics"]["8s"]["min_fde"] for r in rr]) if rr else "-"
+            ade = _mean_std([r["metrics"]["8s"]["min_ade"] for r in rr]) if rr else "-"
+            t = f"{np.mean([r['train_s'] for r in rr]):.0f}" if rr else "-"
+            name = f"{radius:g} m" if label == "radius" else st
+            rows.append(f"| {name} | {ecells} | {ade} | {fde} | {t} |")
+        if rows:
+            lines.extend([f"### {title}", "",
+                          f"| {label} | " + " | ".join(RELATIONS)
+                          + " | minADE@8s | minFDE@8s | train s |",
+                          "|" + "---|" * (len(RELATIONS) + 4), *rows, ""])  # fmt: skip
+
+    sweep("A2L radius sweep (full, OFF): mean edges per held-out scene and errors",
+          [(r, "OFF") for r in RADII], "radius")  # fmt: skip
+    sweep("Strategy sweep (full, radius 10 m): mean edges per held-out scene and errors",
+          [(10.0, s) for s in STRATEGIES], "strategy")  # fmt: skip
+    setup = data.get("setup", {})
+    if setup:
+        lines.append("Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items()))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,148 @@
+"""Benchmark of ``scenegraph build``: Parquet -> graph cache throughput, cache size, read time.
+
+Usage::
+
+    uv run python tools/bench_build.py [--scenes 64] [--synthetic 32] [--json out.json]
+
+Inputs: (1) the real WOMD sample scene (``../shared/data/womd`` or ``$SPARSCENE_DATA``),
+replicated ``--scenes`` times into one TFRecord shard (same content, distinct scenario ids);
+(2) ``--synthetic`` WOMD-sized synthetic scenes (``womd_io.synthetic``, ``womd`` preset).
+Each is converted to Parquet with ``womd_io.convert`` and built with ``build_cache`` (paper
+preset, one worker = one core). Reported per input:
+
+* ``end_to_end``: scenes/s of ``build_cache`` on one core (Parquet read + build + write);
+* ``read_parquet`` / ``build`` / ``write``: the split of that time (each stage timed alone);
+* cache bytes per scene and the source TFRecord bytes per scene (and their ratio);
+* time to read one cached scene (``open_cache(...)[i]``, random ``i``, warm memory map).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scenegraph.build import build_scene_graph
+from scenegraph.cache import build_cache, open_cache, write_shard
+from scenegraph.config import GraphConfig
+from womd_io import read_scenarios
+from womd_io.codec import decode_scenario, encode_scenario
+from womd_io.convert import convert
+from womd_io.tfrecord import iter_records, write_records
+
+
+def _data_root() -> Path:
+    env = os.environ.get("SPARSCENE_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _best(fn, repeat: int = 3) -> float:  # type: ignore[no-untyped-def]
+    """Best-of-``repeat`` wall time of ``fn()`` in seconds (the machine is shared)."""
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def bench_input(name: str, tfrecord: Path, work: Path, cfg: GraphConfig) -> dict:
+    pq_dir = work / f"{name}-parquet"
+    convert([tfrecord], pq_dir, progress=False)
+    scenes = list(read_scenarios(pq_dir))
+    n = len(scenes)
+    out = {"input": name, "scenes": n}
+    out["tfrecord_bytes_per_scene"] = tfrecord.stat().st_size / n
+    g0 = build_scene_graph(scenes[0], cfg)
+    out["agents_mean"] = float(
+        np.mean([build_scene_graph(s, cfg).agents.num_nodes for s in scenes[:8]])
+    )
+    out["lanes_mean"] = float(np.mean([len(s.lanes) for s in scenes[:8]]))
+    out["lane_points_mean"] = float(
+        np.mean([sum(f.points.shape[0] for f in s.lanes) for s in scenes[:8]])
+    )
+    out["edges_scene0"] = {k: r.num_edges for k, r in g0.relations.items()}
+
+    t_read = _best(lambda: list(read_scenarios(pq_dir)))
+    graphs: list = []
+    t_build = _best(lambda: graphs.__setitem__(slice(None), [build_scene_graph(s, cfg) for s in scenes]))
+    t_write = _best(lambda: write_shard(graphs, work / f"{name}-w.arrow", cfg))
+
+    def e2e() -> None:
+        d = work / f"{name}-cache-{time.perf_counter_ns()}"
+        build_cache(pq_dir, d, cfg, workers=1)
+
+    t_e2e = _best(e2e)
+    out["end_to_end_scenes_per_s"] = n / t_e2e
+    out["read_parquet_ms_per_scene"] = 1e3 * t_read / n
+    out["build_ms_per_scene"] = 1e3 * t_build / n
+    out["build_only_scenes_per_s"] = n / t_build
+    out["write_ms_per_scene"] = 1e3 * t_write / n
+
+    cache_path = build_cache(pq_dir, work / f"{name}-cache", cfg)
+    arrow_bytes = sum(p.stat().st_size for p in cache_path.glob("*.arrow"))
+    out["cache_bytes_per_scene"] = arrow_bytes / n
+    out["cache_over_tfrecord"] = out["cache_bytes_per_scene"] / out["tfrecord_bytes_per_scene"]
+
+    cache = open_cache(cache_path)
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, n, size=2000)
+    for i in idx[:50]:
+        cache[int(i)]  # warm the memory maps
+    reads = []
+    for _ in range(3):
+        t = time.perf_counter()
+        for i in idx:
+            cache[int(i)]
+        reads.append((time.perf_counter() - t) / idx.size)
+    out["read_cached_scene_ms"] = 1e3 * min(reads)
+    out["read_cached_scene_ms_median_of_runs"] = 1e3 * statistics.median(reads)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=64, help="copies of the real scene")
+    ap.add_argument("--synthetic", type=int, default=32, help="synthetic WOMD-sized scenes")
+    ap.add_argument("--json", type=Path, default=None, help="write the results here")
+    args = ap.parse_args(argv)
+    cfg = GraphConfig.preset("paper")
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        sample = _data_root() / "womd" / "motion_data_one_scenario.tfrecord"
+        if sample.is_file() and args.scenes > 0:
+            scn = decode_scenario(next(iter(iter_records(sample))).payload)
+            from dataclasses import replace
+
+            payloads = [
+                encode_scenario(replace(scn, scenario_id=f"{scn.scenario_id}-{k}"))
+                for k in range(args.scenes)
+            ]
+            write_records(work / "real.tfrecord", payloads)
+            results.append(bench_input("real WOMD sample (x%d)" % args.scenes,
+                                       work / "real.tfrecord", work, cfg))  # fmt: skip
+        else:
+            print(f"real sample not found at {sample}; skipped", file=sys.stderr)
+        if args.synthetic > 0:
+            from womd_io.synthetic import generate_scenario
+
+            payloads = [encode_scenario(generate_scenario(s)) for s in range(args.synthetic)]
+            write_records(work / "synth.tfrecord", payloads)
+            results.append(bench_input("synthetic womd preset (%d)" % args.synthetic,
+                                       work / "synth.tfrecord", work, cfg))  # fmt: skip
+    for r in results:
+        print(json.dumps(r, indent=1))
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

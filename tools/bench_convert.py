@@ -1,0 +1,266 @@
+"""Benchmark of ``womd-io convert``: scenes per second per core, end to end (TFRecord bytes ->
+decoded scenes -> Parquet files on disk), on the real WOMD sample and on synthetic shards.
+
+Usage::
+
+    uv run python tools/bench_convert.py                     # real sample x 200, synthetic 2 x 100
+    uv run python tools/bench_convert.py --repeat 5 --write-docs
+
+Per core = scenes / CPU seconds of the converting process (``time.process_time``), which is
+what one core sustains; wall-clock rates are printed too (they drop when the machine is shared).
+The real sample is one ~1 MB scenario; it is repeated ``--real-scenes`` times into one shard.
+``--write-docs`` replaces the ``## womd_io conversion`` section of ``docs/benchmarks.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from womd_io.codec import decode_scenario, decode_scenario_columns, decode_scenario_generic
+from womd_io.convert import convert
+from womd_io.tables import scenarios_to_tables
+from womd_io.tfrecord import iter_records, write_records
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = "womd/motion_data_one_scenario.tfrecord"
+HEADING = "## womd_io conversion"
+
+
+def cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.CalledProcessError):
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def timed(fn, repeat: int) -> tuple[list[float], list[float]]:
+    """(wall seconds, CPU seconds) of ``repeat`` calls."""
+    walls, cpus = [], []
+    for _ in range(repeat):
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return walls, cpus
+
+
+def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
+    """Median CPU milliseconds per scene of each stage, on ``payloads``."""
+    n = len(payloads)
+    out: dict[str, float] = {}
+    _, c = timed(lambda: [decode_scenario_columns(p) for p in payloads], repeat)
+    out["decode (fast path, columns)"] = statistics.median(c) / n * 1e3
+    _, c = timed(lambda: [decode_scenario(p) for p in payloads], repeat)
+    out["decode_scenario (fast path, objects)"] = statistics.median(c) / n * 1e3
+    few = payloads[: max(1, min(n, 10))]
+    _, c = timed(lambda: [decode_scenario_generic(p) for p in few], 1)
+    out["decode_scenario_generic (upb, field by field)"] = c[0] / len(few) * 1e3
+    parts = [decode_scenario_columns(p) for p in payloads]
+    scns = [s for s, _ in parts]
+    cols = [m for _, m in parts]
+    _, c = timed(lambda: scenarios_to_tables(scns, None, cols), repeat)
+    out["build Arrow tables"] = statistics.median(c) / n * 1e3
+    tables = scenarios_to_tables(scns, None, cols)
+    with tempfile.TemporaryDirectory() as d:
+
+        def write() -> None:
+            for name, t in tables.items():
+                pq.write_table(
+                    t,
+                    Path(d) / f"{name}.parquet",
+                    compression="zstd",
+                    compression_level=1,
+                    use_dictionary=["scenario_id"],
+                    write_statistics=["scenario_id"],
+                )
+
+        _, c = timed(write, repeat)
+    out["write Parquet (zstd 1)"] = statistics.median(c) / n * 1e3
+    return out
+
+
+def end_to_end(shards: list[Path], repeat: int, workers: int = 1) -> dict[str, float]:
+    """Convert ``shards`` ``repeat`` times into fresh folders; scenes/s per core and wall."""
+    rates_cpu, rates_wall = [], []
+    scenes = 0
+    for _ in range(repeat):
+        d = Path(tempfile.mkdtemp(prefix="bench_convert_"))
+        try:
+            w, c = time.perf_counter(), time.process_time()
+            rep = convert(shards, d / "out", workers=workers, progress=False)
+            wall, cpu = time.perf_counter() - w, time.process_time() - c
+            assert rep.exit_code == 0, [s.error for s in rep.shards]
+            scenes = rep.num_scenarios
+            if workers == 1:
+                rates_cpu.append(scenes / cpu)
+            rates_wall.append(scenes / wall)
+            out_bytes = sum(f.stat().st_size for f in (d / "out").rglob("*.parquet"))
+        finally:
+            shutil.rmtree(d, ignore_errors=True)
+    res = {
+        "scenes": scenes,
+        "wall_best": max(rates_wall),
+        "wall_median": statistics.median(rates_wall),
+        "out_bytes_per_scene": out_bytes / max(scenes, 1),
+    }
+    if rates_cpu:
+        res["cpu_best"] = max(rates_cpu)
+        res["cpu_median"] = statistics.median(rates_cpu)
+    return res
+
+
+def scene_stats(shards: list[Path]) -> dict[str, float]:
+    tr, vis, lanes, pts, sig, size = [], [], [], [], [], []
+    for s in shards:
+        for rec in iter_records(s):
+            scn = decode_scenario(rec.payload)
+            tr.append(scn.tracks.num_tracks)
+            vis.append(int(scn.tracks.valid[:, min(scn.current_time_index, scn.num_steps - 1)].sum()))
+            lanes.append(len(scn.lanes))
+            pts.append(sum(f.points.shape[0] for f in scn.map_features))
+            sig.append(len(scn.signal_states))
+            size.append(len(rec.payload))
+    return {
+        "tracks": float(np.mean(tr)),
+        "visible": float(np.mean(vis)),
+        "lanes": float(np.mean(lanes)),
+        "points": float(np.mean(pts)),
+        "signals": float(np.mean(sig)),
+        "kb": float(np.mean(size)) / 1e3,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--real-scenes", type=int, default=200, help="copies of the real sample in its shard")
+    ap.add_argument("--synth-scenes", type=int, default=100, help="synthetic scenes per shard (0: skip)")
+    ap.add_argument("--synth-shards", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("SPARSCENE_DATA", ROOT.parent / "shared" / "data")))
+    ap.add_argument("--write-docs", action="store_true", help="update docs/benchmarks.md")
+    args = ap.parse_args()
+
+    work = Path(tempfile.mkdtemp(prefix="bench_convert_src_"))
+    lines: list[str] = []
+    try:
+        sample = args.data / SAMPLE
+        payload = next(iter_records(sample)).payload
+        real = work / "real.tfrecord"
+        write_records(real, [payload] * args.real_scenes)
+        print(f"real sample: {len(payload):,} bytes, {args.real_scenes} copies", flush=True)
+        st = stages([payload] * min(args.real_scenes, 50), args.repeat)
+        e2e_real = end_to_end([real], args.repeat)
+        print(st, e2e_real, flush=True)
+
+        synth: dict[str, object] | None = None
+        if args.synth_scenes > 0:
+            try:
+                from womd_io.synthetic import write_synthetic_shards
+            except ImportError as exc:  # generator not available
+                print(f"synthetic generator unavailable: {exc}")
+            else:
+                t = time.perf_counter()
+                shards = write_synthetic_shards(work / "synth", args.synth_scenes * args.synth_shards, args.synth_shards, seed=0)
+                gen_s = time.perf_counter() - t
+                stats = scene_stats(shards)
+                e2e_syn = end_to_end(shards, args.repeat)
+                e2e_par = end_to_end(shards, 1, workers=args.synth_shards) if args.synth_shards > 1 else None
+                payloads = [r.payload for r in iter_records(shards[0])][:50]
+                synth = {"stats": stats, "e2e": e2e_syn, "par": e2e_par, "stages": stages(payloads, args.repeat), "gen_s": gen_s}
+                print(synth, flush=True)
+
+        cmd = "uv run python tools/bench_convert.py " + " ".join(sys.argv[1:])
+        lines += [
+            HEADING,
+            "",
+            f"`{cmd.strip()}` (`tools/bench_convert.py`). Machine: {os.cpu_count()} cores of an "
+            f"{cpu_model()}, Python {platform.python_version()}, shared with other jobs while it ran. "
+            "End to end = TFRecord read + CRC checks + decode + Arrow tables + zstd Parquet files "
+            "on disk + manifest, one worker process (`convert(..., workers=1)`). "
+            "*Per core* is scenes per CPU-second of that process; *wall* is scenes per "
+            f"wall-clock second (lower when other jobs share the cores). {args.repeat} runs each; "
+            "best and median.",
+            "",
+            "| input | scenes | per core, best | per core, median | wall, best | wall, median | Parquet kB/scene |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            f"| real sample (`{SAMPLE}`, {len(payload) / 1e3:.0f} kB) x {args.real_scenes} | {e2e_real['scenes']} | "
+            f"{e2e_real['cpu_best']:.1f} | {e2e_real['cpu_median']:.1f} | {e2e_real['wall_best']:.1f} | "
+            f"{e2e_real['wall_median']:.1f} | {e2e_real['out_bytes_per_scene'] / 1e3:.0f} |",
+        ]
+        if synth is not None:
+            e = synth["e2e"]
+            s = synth["stats"]
+            lines.append(
+                f"| synthetic (`womd-io synth`, seed 0), {args.synth_shards} shards | {e['scenes']} | "  # type: ignore[index]
+                f"{e['cpu_best']:.1f} | {e['cpu_median']:.1f} | {e['wall_best']:.1f} | {e['wall_median']:.1f} | "  # type: ignore[index]
+                f"{e['out_bytes_per_scene'] / 1e3:.0f} |"  # type: ignore[index]
+            )
+            if synth["par"]:
+                p = synth["par"]
+                lines += [
+                    "",
+                    f"With `--workers {args.synth_shards}` over the {args.synth_shards} synthetic shards: "
+                    f"{p['wall_best']:.1f} scenes/s wall (one run, including process start-up).",  # type: ignore[index]
+                ]
+            lines += [
+                "",
+                f"Synthetic scenes (mean per scene): {s['tracks']:.0f} tracks, {s['visible']:.0f} valid at the "  # type: ignore[index]
+                f"current step, {s['lanes']:.0f} lanes, {s['points']:,.0f} map points, {s['signals']:,.0f} "  # type: ignore[index]
+                f"signal lane states, {s['kb']:.0f} kB serialized; the real sample has 83 tracks, 199 lanes, "  # type: ignore[index]
+                "19,636 map points, 1,092 signal lane states, 953 kB.",
+            ]
+        lines += ["", "CPU milliseconds per scene by stage (median; one process):", ""]
+        head = "| stage | real sample |" + (" synthetic |" if synth else "")
+        lines += [head, "| --- | --- |" + (" --- |" if synth else "")]
+        for k, v in st.items():
+            row = f"| {k} | {v:.2f} |"
+            if synth:
+                row += f" {synth['stages'][k]:.2f} |"  # type: ignore[index]
+            lines.append(row)
+        lines += [
+            "",
+            "The fast decoder walks the wire format itself: the ~7,500 `ObjectState` and ~20,000 "
+            "`MapPoint` sub-messages of a scene are located by a vectorized run scan (records of "
+            "equal size are checked in one numpy step) and decoded by gathering their fixed64 / "
+            "fixed32 bytes with numpy; lane neighbours and boundaries go through upb on the "
+            "remaining bytes. It falls back to upb for any layout it does not expect, and the "
+            "tests check it against the field-by-field path.",
+            "",
+        ]
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    text = "\n".join(lines)
+    print(text)
+    if args.write_docs:
+        doc = ROOT / "docs" / "benchmarks.md"
+        old = doc.read_text() if doc.exists() else "# Benchmarks\n"
+        if HEADING in old:
+            a = old.index(HEADING)
+            z = old.find("\n## ", a + len(HEADING))
+            new = old[:a] + text + (old[z + 1 :] if z >= 0 else "")
+        else:
+            new = old.rstrip("\n") + "\n\n" + text
+        tmp = doc.with_suffix(".md.tmp")
+        tmp.write_text(new)
+        os.replace(tmp, doc)
+        print(f"updated {doc}")
+
+
+if __name__ == "__main__":
+    main()
