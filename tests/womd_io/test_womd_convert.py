@@ -21,7 +21,7 @@ from womd_io.codec import decode_scenario
 from womd_io.convert import MANIFEST_NAME, load_manifest
 from womd_io.proto import scenario_pb2
 from womd_io.tables import SCHEMAS, TABLE_NAMES
-from womd_io.tfrecord import RecordError, write_records
+from womd_io.tfrecord import RecordError, iter_records, write_records
 
 
 @pytest.fixture(scope="module")
@@ -296,3 +296,24 @@ def test_empty_scenarios_table_shapes(tmp_path: Path) -> None:
         assert pq.read_table(f).num_rows == 0 and pq.read_schema(f).equals(SCHEMAS[t])
     assert list(read_scenarios(tmp_path / "out")) == []
     assert np.all(True)
+
+
+def test_synthetic_round_trip(tmp_path: Path) -> None:
+    synthetic = pytest.importorskip("womd_io.synthetic")
+    shards = synthetic.write_synthetic_shards(tmp_path / "syn", num_scenes=2, num_shards=1, seed=3)
+    rep = convert(shards, tmp_path / "out", progress=False)
+    assert rep.exit_code == 0 and rep.num_scenarios == 2
+    originals = [scenario_pb2.Scenario.FromString(p) for p in (r.payload for r in iter_records(shards[0]))]
+    back = list(read_scenarios(tmp_path / "out"))
+    assert [scenario_to_proto(s) for s in back] == originals
+    for s, r in zip(back, iter_records(shards[0]), strict=True):
+        assert_scenarios_equal(s, decode_scenario(r.payload))
+
+
+def test_batches_are_aligned_row_groups(tmp_path: Path, sample_payload: bytes) -> None:
+    src = make_shard(tmp_path / "b.tfrecord", [sample_payload] * 5)
+    rep = convert([src], tmp_path / "out", batch_size=2, progress=False)
+    assert rep.exit_code == 0
+    for t in TABLE_NAMES:
+        assert pq.ParquetFile(tmp_path / "out" / t / "b.tfrecord.parquet").metadata.num_row_groups == 3
+    assert [s.scenario_id for s in read_scenarios(tmp_path / "out")] == ["637f20cafde22ff8"] * 5

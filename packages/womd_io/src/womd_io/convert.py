@@ -197,7 +197,8 @@ def convert_shard(
                     use_dictionary=_DICT_COLUMNS.get(t, ["scenario_id"]),
                     **_PARQUET_OPTS,
                 )
-            writers[t].write_table(table)
+            # one row group per batch in every table, so readers can go batch by batch
+            writers[t].write_table(table, row_group_size=max(table.num_rows, 1))
             rows[t] += table.num_rows
 
     try:

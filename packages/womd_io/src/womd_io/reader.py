@@ -50,9 +50,15 @@ def read_scenarios(path: str | os.PathLike[str]) -> Iterator[Scenario]:
     """Yield every :class:`Scenario` of a converted Parquet dataset (folder or one file),
     shard by shard in name order, scenarios in their TFRecord order."""
     for files in dataset_shards(path):
-        tables = {t: pq.read_table(f) for t, f in files.items()}
+        pfs = {t: pq.ParquetFile(f) for t, f in files.items()}
+        groups = {pf.metadata.num_row_groups for pf in pfs.values()}
         try:
-            yield from scenarios_from_tables(tables)
+            if len(groups) == 1:
+                # files written by convert: row group i of every table holds the same batch
+                for i in range(groups.pop()):
+                    yield from scenarios_from_tables({t: pf.read_row_group(i) for t, pf in pfs.items()})
+            else:
+                yield from scenarios_from_tables({t: pf.read() for t, pf in pfs.items()})
         except ValueError as exc:
             raise ValueError(f"{files['scenarios']}: {exc}") from None
 
