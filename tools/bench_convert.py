@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import shutil
 import statistics
 import subprocess
@@ -27,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-
 from womd_io.codec import decode_scenario, decode_scenario_columns, decode_scenario_generic
 from womd_io.convert import convert
 from womd_io.tables import scenarios_to_tables
@@ -103,12 +103,15 @@ def end_to_end(shards: list[Path], repeat: int, workers: int = 1) -> dict[str, f
         d = Path(tempfile.mkdtemp(prefix="bench_convert_"))
         try:
             w, c = time.perf_counter(), time.process_time()
+            ch = resource.getrusage(resource.RUSAGE_CHILDREN)
             rep = convert(shards, d / "out", workers=workers, progress=False)
             wall, cpu = time.perf_counter() - w, time.process_time() - c
+            ch2 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            # worker processes (reaped when the pool shuts down) count as well
+            cpu += (ch2.ru_utime + ch2.ru_stime) - (ch.ru_utime + ch.ru_stime)
             assert rep.exit_code == 0, [s.error for s in rep.shards]
             scenes = rep.num_scenarios
-            if workers == 1:
-                rates_cpu.append(scenes / cpu)
+            rates_cpu.append(scenes / cpu)
             rates_wall.append(scenes / wall)
             out_bytes = sum(f.stat().st_size for f in (d / "out").rglob("*.parquet"))
         finally:
@@ -119,9 +122,8 @@ def end_to_end(shards: list[Path], repeat: int, workers: int = 1) -> dict[str, f
         "wall_median": statistics.median(rates_wall),
         "out_bytes_per_scene": out_bytes / max(scenes, 1),
     }
-    if rates_cpu:
-        res["cpu_best"] = max(rates_cpu)
-        res["cpu_median"] = statistics.median(rates_cpu)
+    res["cpu_best"] = max(rates_cpu)
+    res["cpu_median"] = statistics.median(rates_cpu)
     return res
 
 
@@ -131,7 +133,9 @@ def scene_stats(shards: list[Path]) -> dict[str, float]:
         for rec in iter_records(s):
             scn = decode_scenario(rec.payload)
             tr.append(scn.tracks.num_tracks)
-            vis.append(int(scn.tracks.valid[:, min(scn.current_time_index, scn.num_steps - 1)].sum()))
+            vis.append(
+                int(scn.tracks.valid[:, min(scn.current_time_index, scn.num_steps - 1)].sum())
+            )
             lanes.append(len(scn.lanes))
             pts.append(sum(f.points.shape[0] for f in scn.map_features))
             sig.append(len(scn.signal_states))
@@ -147,12 +151,22 @@ def scene_stats(shards: list[Path]) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--real-scenes", type=int, default=200, help="copies of the real sample in its shard")
-    ap.add_argument("--synth-scenes", type=int, default=100, help="synthetic scenes per shard (0: skip)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--real-scenes", type=int, default=200, help="copies of the real sample in its shard"
+    )
+    ap.add_argument(
+        "--synth-scenes", type=int, default=100, help="synthetic scenes per shard (0: skip)"
+    )
     ap.add_argument("--synth-shards", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--data", type=Path, default=Path(os.environ.get("SPARSCENE_DATA", ROOT.parent / "shared" / "data")))
+    ap.add_argument(
+        "--data",
+        type=Path,
+        default=Path(os.environ.get("SPARSCENE_DATA", ROOT.parent / "shared" / "data")),
+    )
     ap.add_argument("--write-docs", action="store_true", help="update docs/benchmarks.md")
     args = ap.parse_args()
 
@@ -176,13 +190,25 @@ def main() -> None:
                 print(f"synthetic generator unavailable: {exc}")
             else:
                 t = time.perf_counter()
-                shards = write_synthetic_shards(work / "synth", args.synth_scenes * args.synth_shards, args.synth_shards, seed=0)
+                shards = write_synthetic_shards(
+                    work / "synth", args.synth_scenes * args.synth_shards, args.synth_shards, seed=0
+                )
                 gen_s = time.perf_counter() - t
                 stats = scene_stats(shards)
                 e2e_syn = end_to_end(shards, args.repeat)
-                e2e_par = end_to_end(shards, 1, workers=args.synth_shards) if args.synth_shards > 1 else None
+                e2e_par = (
+                    end_to_end(shards, 1, workers=args.synth_shards)
+                    if args.synth_shards > 1
+                    else None
+                )
                 payloads = [r.payload for r in iter_records(shards[0])][:50]
-                synth = {"stats": stats, "e2e": e2e_syn, "par": e2e_par, "stages": stages(payloads, args.repeat), "gen_s": gen_s}
+                synth = {
+                    "stats": stats,
+                    "e2e": e2e_syn,
+                    "par": e2e_par,
+                    "stages": stages(payloads, args.repeat),
+                    "gen_s": gen_s,
+                }
                 print(synth, flush=True)
 
         cmd = "uv run python tools/bench_convert.py " + " ".join(sys.argv[1:])
@@ -215,8 +241,11 @@ def main() -> None:
                 p = synth["par"]
                 lines += [
                     "",
-                    f"With `--workers {args.synth_shards}` over the {args.synth_shards} synthetic shards: "
-                    f"{p['wall_best']:.1f} scenes/s wall (one run, including process start-up).",  # type: ignore[index]
+                    f"With `--workers {args.synth_shards}` over the {args.synth_shards} synthetic shards "
+                    f"(one run; includes starting the worker processes, which import numpy/pyarrow): "
+                    f"{p['wall_best']:.1f} scenes/s wall, {p['cpu_best']:.1f} scenes per CPU-second "  # type: ignore[index]
+                    "summed over all processes. Wall-clock scaling cannot be shown on a 2-core machine "
+                    "that other jobs keep busy.",
                 ]
             lines += [
                 "",
@@ -235,12 +264,17 @@ def main() -> None:
             lines.append(row)
         lines += [
             "",
-            "The fast decoder walks the wire format itself: the ~7,500 `ObjectState` and ~20,000 "
-            "`MapPoint` sub-messages of a scene are located by a vectorized run scan (records of "
-            "equal size are checked in one numpy step) and decoded by gathering their fixed64 / "
-            "fixed32 bytes with numpy; lane neighbours and boundaries go through upb on the "
-            "remaining bytes. It falls back to upb for any layout it does not expect, and the "
-            "tests check it against the field-by-field path.",
+            "The fast decoder (`womd_io.codec.decode_scenario`) walks the wire format itself: the "
+            "~7,500 `ObjectState` records of a scene are located in lockstep over all tracks (one "
+            "numpy step per time step), the ~20,000 `MapPoint` records by a vectorized run scan "
+            "(consecutive records of equal size are checked in one numpy step), and both are "
+            "decoded by gathering their fixed64 / fixed32 values through unaligned numpy views; "
+            "lane neighbours and boundaries go through upb on the remaining bytes, signal lane "
+            "states are decoded vectorized too. Any layout it does not expect sends the record "
+            "to upb + the field-by-field path (`decode_scenario_generic`), and the tests check "
+            "the two against each other. The Parquet size of the real sample is small because "
+            "its 200 identical copies compress against each other; the synthetic scenes give the "
+            "realistic size (about 55% of the TFRecord bytes).",
             "",
         ]
     finally:

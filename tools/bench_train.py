@@ -33,7 +33,37 @@ def make_graphs(num_scenes: int, seed: int):
     from womd_io.synthetic import SynthConfig, generate_scenario
 
     cfg, syn = GraphConfig.preset("paper"), SynthConfig.preset("womd")
-    return [build_scene_graph(generate_scenario(seed, syn, index=i), cfg) for i in range(num_scenes)]
+    return [
+        build_scene_graph(generate_scenario(seed, syn, index=i), cfg) for i in range(num_scenes)
+    ]
+
+
+def cache_read_time(num_scenes: int, seed: int, batch_scenes: int) -> dict[str, float]:
+    """Seconds per batch to read scenes from a memory-mapped graph cache and collate them
+    (``SceneDataset`` + ``make_loader``, no workers), on a cache built in a temporary folder."""
+    import tempfile
+    from pathlib import Path
+
+    from scenegraph.cache import build_cache
+    from scenegraph.config import GraphConfig
+    from sparmodel.data import SceneBatchSampler, SceneDataset, make_loader
+    from womd_io.synthetic import SynthConfig, write_synthetic_shards
+
+    with tempfile.TemporaryDirectory() as tmp:
+        shards = write_synthetic_shards(
+            Path(tmp) / "raw", num_scenes, 1, seed, SynthConfig.preset("womd")
+        )
+        cache = build_cache(shards[0].parent, Path(tmp) / "graphs", GraphConfig.preset("paper"))
+        ds = SceneDataset(cache)
+        loader = make_loader(ds, SceneBatchSampler(len(ds), batch_scenes, shuffle=False))
+        t0 = time.perf_counter()
+        n = sum(1 for _ in loader)
+        per_batch = (time.perf_counter() - t0) / max(n, 1)
+        size = sum(f.stat().st_size for f in Path(cache).glob("*.arrow"))
+    return {
+        "read_collate_s_per_batch": round(per_batch, 4),
+        "cache_bytes_per_scene": int(size / num_scenes),
+    }
 
 
 def scene_stats(graphs) -> dict[str, float]:
@@ -49,8 +79,9 @@ def scene_stats(graphs) -> dict[str, float]:
     return {k: round(float(v), 1) for k, v in zip(keys, rows, strict=True)}
 
 
-def bench_preset(preset: str, graphs, batch_scenes: int, steps: int, warmup: int,
-                 device: torch.device, amp: bool) -> dict[str, float]:
+def bench_preset(
+    preset: str, graphs, batch_scenes: int, steps: int, warmup: int, device: torch.device, amp: bool
+) -> dict[str, float]:
     from sparmodel.config import ModelConfig
     from sparmodel.data import collate_scenes
     from sparmodel.model import SparSceneModel, count_parameters
@@ -61,8 +92,10 @@ def bench_preset(preset: str, graphs, batch_scenes: int, steps: int, warmup: int
     model = SparSceneModel(cfg).to(device)
     opt = make_optimizer(model)
     n = len(graphs)
-    groups = [[graphs[(s * batch_scenes + j) % n] for j in range(batch_scenes)]
-              for s in range(warmup + steps)]
+    groups = [
+        [graphs[(s * batch_scenes + j) % n] for j in range(batch_scenes)]
+        for s in range(warmup + steps)
+    ]
     t0 = time.perf_counter()
     batches = [collate_scenes(g) for g in groups]
     collate_s = (time.perf_counter() - t0) / len(groups)
@@ -114,18 +147,21 @@ def main() -> None:
     graphs = make_graphs(args.scenes, args.seed)
     build_s = time.perf_counter() - t0
     result = {
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor()
-        or platform.machine(),
+        "device": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else platform.processor() or platform.machine(),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "cpu_count": os.cpu_count(),
         "load_avg_1m_before": round(os.getloadavg()[0], 2),
         "amp_bf16": device.type == "cuda" and not args.no_amp,
         "scenes": scene_stats(graphs),
+        "cache": cache_read_time(args.scenes, args.seed, args.batch_scenes),
         "synth_and_build_s": round(build_s, 2),
         "runs": [
-            bench_preset(p, graphs, args.batch_scenes, args.steps, args.warmup, device,
-                         not args.no_amp)
+            bench_preset(
+                p, graphs, args.batch_scenes, args.steps, args.warmup, device, not args.no_amp
+            )
             for p in args.presets
         ],
         "load_avg_1m_after": round(os.getloadavg()[0], 2),

@@ -152,7 +152,13 @@ def random_graph(
     ok3 = a2a_src != a2a_dst
     relations = {
         "L2L_F": make_relation(
-            "lane", "lane", lf_src[ok], lf_dst[ok], nl, lpose, lpose,
+            "lane",
+            "lane",
+            lf_src[ok],
+            lf_dst[ok],
+            nl,
+            lpose,
+            lpose,
             np.full(int(ok.sum()), EdgeKind.SUCCESSOR, np.int8),
         ),
         "L2L_O": make_relation(
@@ -172,8 +178,9 @@ def random_graph(
     )
 
 
-def _permute_relation(rel: Relation, src_map: np.ndarray | None, dst_perm: np.ndarray | None,
-                      num_dst: int) -> Relation:
+def _permute_relation(
+    rel: Relation, src_map: np.ndarray | None, dst_perm: np.ndarray | None, num_dst: int
+) -> Relation:
     """Relabel nodes: ``src_map[old] = new`` for sources; ``dst_perm[new] = old`` for targets."""
     src = rel.indices
     dst = rel.targets()
@@ -234,8 +241,9 @@ def transform_poses(g: SceneGraph, angle: float, shift: tuple[float, float]) -> 
     rels = {}
     for name, rel in g.relations.items():
         attr = edge_attr(poses[rel.src], poses[rel.dst], rel.indices, rel.targets())
-        rels[name] = Relation(rel.src, rel.dst, rel.indptr, rel.indices, rel.kind,
-                              attr.reshape(-1, 4))
+        rels[name] = Relation(
+            rel.src, rel.dst, rel.indptr, rel.indices, rel.kind, attr.reshape(-1, 4)
+        )
     fields = {k: getattr(g.agents, k) for k in g.agents.__dataclass_fields__}
     fields["pose"] = ap
     lfields = {k: getattr(g.lanes, k) for k in g.lanes.__dataclass_fields__}

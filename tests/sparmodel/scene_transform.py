@@ -33,6 +33,8 @@ def transform_scenario(scn: Scenario, angle: float, shift: tuple[float, float]) 
     if len(sp):
         sp[:, 0], sp[:, 1] = xy(sig.stop_point[:, 0], sig.stop_point[:, 1])
     return dataclasses.replace(
-        scn, tracks=tracks, map_features=tuple(feats),
+        scn,
+        tracks=tracks,
+        map_features=tuple(feats),
         signal_states=dataclasses.replace(sig, stop_point=sp),
     )

@@ -9,7 +9,6 @@ import pytest
 import torch
 from graph_factory import random_graph
 from scenegraph.collate import collate
-
 from sparmodel.batch import GraphBatch
 
 

@@ -8,7 +8,6 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from graph_factory import random_graph
-
 from sparmodel.config import ModelConfig
 from sparmodel.data import collate_scenes
 from sparmodel.model import SparSceneModel
@@ -46,7 +45,11 @@ def _worker(rank: int, init: str, out: str) -> None:
 def test_two_rank_step_equals_single_process_union(tmp_path):
     init = f"file://{tmp_path / 'pg_init'}"
     out = str(tmp_path / "rank0.pt")
-    mp.spawn(_worker, args=(init, out), nprocs=2, join=True)
+    # fork where available: the children inherit the imported modules (spawn re-imports torch
+    # and PyG in each child, ~10x slower on a busy machine); the parent runs with one intra-op
+    # thread (conftest), so there is no OpenMP pool to break across fork
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    mp.start_processes(_worker, args=(init, out), nprocs=2, join=True, start_method=method)
     ddp_result = torch.load(out, weights_only=True)
 
     torch.manual_seed(0)

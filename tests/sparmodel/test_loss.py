@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from sparmodel.loss import per_mode_errors, supervised_mask, trajectory_loss
 
 
@@ -48,8 +47,12 @@ def test_supervised_rule_and_mean_over_agents():
 
 def test_no_supervised_agents_gives_zero_loss_with_graph():
     traj = torch.randn(3, 6, 80, 2, requires_grad=True)
-    out = trajectory_loss(traj, torch.zeros(3, 80, 2), torch.zeros(3, 80, dtype=torch.bool),
-                          torch.ones(3, dtype=torch.bool))
+    out = trajectory_loss(
+        traj,
+        torch.zeros(3, 80, 2),
+        torch.zeros(3, 80, dtype=torch.bool),
+        torch.ones(3, dtype=torch.bool),
+    )
     assert out.loss.item() == 0.0 and out.num_supervised == 0
     out.loss.backward()
     assert traj.grad is not None and float(traj.grad.abs().sum()) == 0.0

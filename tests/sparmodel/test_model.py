@@ -7,7 +7,6 @@ import pytest
 import torch
 from graph_factory import permute_agents, random_graph, transform_poses
 from scenegraph.collate import collate
-
 from sparmodel.batch import GraphBatch
 from sparmodel.config import VARIANTS, ModelConfig
 from sparmodel.model import DECODER_NAMES, SparSceneModel, count_parameters
@@ -121,8 +120,16 @@ def test_parameter_counts():
     counts = count_parameters(SparSceneModel(ModelConfig.preset("paper")))
     assert 3.0e6 <= counts["total"] <= 3.4e6  # the paper reports 3.2 M (Tab. II)
     assert sum(v for k, v in counts.items() if k != "total") == counts["total"]
-    assert set(counts) == {"agent_encoder", "lane_encoder", "edge_encoder", "til", "l2a", "a2a",
-                           "decoders", "total"}
+    assert set(counts) == {
+        "agent_encoder",
+        "lane_encoder",
+        "edge_encoder",
+        "til",
+        "l2a",
+        "a2a",
+        "decoders",
+        "total",
+    }
     small = count_parameters(SparSceneModel(ModelConfig.preset("cpu-small", variant="AL+G2")))
     assert "til" not in small and "a2a" not in small
 

@@ -9,13 +9,12 @@ import numpy as np
 import pytest
 import torch
 from scene_transform import transform_scenario
-from typer.testing import CliRunner
-
 from sparmodel.batch import GraphBatch
 from sparmodel.checkpoint import load_model
 from sparmodel.cli import app
 from sparmodel.config import ModelConfig
 from sparmodel.model import SparSceneModel
+from typer.testing import CliRunner
 
 synthetic = pytest.importorskip("womd_io.synthetic")
 build = pytest.importorskip("scenegraph.build")
@@ -46,11 +45,30 @@ def test_train_cli_on_a_synthetic_cache_and_resume(tmp_path):
     from scenegraph.cache import build_cache
 
     shards = synthetic.write_synthetic_shards(tmp_path / "raw", 4, 2, seed=5, config=_small())
-    cache = build_cache(shards[0].parent, tmp_path / "graphs", sg_config.GraphConfig.preset("paper"))
+    cache = build_cache(
+        shards[0].parent, tmp_path / "graphs", sg_config.GraphConfig.preset("paper")
+    )
     run = tmp_path / "run"
-    args = ["train", "--cache", str(cache), "--val-cache", str(cache), "--out", str(run),
-            "--preset", "tiny", "--epochs", "2", "--batch-scenes", "2", "--workers", "1",
-            "--no-progress", "--max-nodes", "400"]
+    args = [
+        "train",
+        "--cache",
+        str(cache),
+        "--val-cache",
+        str(cache),
+        "--out",
+        str(run),
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--batch-scenes",
+        "2",
+        "--workers",
+        "1",
+        "--no-progress",
+        "--max-nodes",
+        "400",
+    ]
     runner = CliRunner()
     first = runner.invoke(app, [*args, "--stop-after", "1"])
     assert first.exit_code == 0, first.output
@@ -69,6 +87,8 @@ def test_cli_help_has_examples_and_errors_are_clear(tmp_path):
     assert res.exit_code == 0 and "Example: sparmodel train --cache" in res.output
     res = runner.invoke(app, ["params", "--preset", "cpu-small"])
     assert res.exit_code == 0 and "total" in res.output
-    res = runner.invoke(app, ["train", "--cache", str(tmp_path / "nope"), "--out",
-                              str(tmp_path / "r"), "--no-progress"])
+    res = runner.invoke(
+        app,
+        ["train", "--cache", str(tmp_path / "nope"), "--out", str(tmp_path / "r"), "--no-progress"],
+    )
     assert res.exit_code == 1 and "nope" in res.output

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 from graph_factory import random_graph
-
 from sparmodel.checkpoint import load_checkpoint, load_model, save_checkpoint
 from sparmodel.config import ModelConfig
 from sparmodel.data import SceneDataset, collate_scenes
@@ -18,8 +17,15 @@ from sparmodel.train import NonFiniteLossError, TrainConfig, make_optimizer, tra
 
 
 def _cfg(tmp_path, **kw) -> TrainConfig:
-    base = dict(cache="in-memory", out=str(tmp_path), preset="tiny", epochs=2, batch_scenes=2,
-                progress=False, lr=3e-3)
+    base = dict(
+        cache="in-memory",
+        out=str(tmp_path),
+        preset="tiny",
+        epochs=2,
+        batch_scenes=2,
+        progress=False,
+        lr=3e-3,
+    )
     base.update(kw)
     return TrainConfig(**base)
 

@@ -64,3 +64,46 @@ def test_info_on_bad_input(tmp_path: Path) -> None:
     p.write_bytes(b"")
     res = runner.invoke(app, ["info", str(p)])
     assert res.exit_code == 1 and "empty file" in res.output
+
+
+def test_convert_a_folder_of_shards(tmp_path: Path, sample_payload: bytes) -> None:
+    (tmp_path / "in").mkdir()
+    for i in range(2):
+        write_records(tmp_path / "in" / f"x.tfrecord-0000{i}-of-00002", [sample_payload])
+    (tmp_path / "in" / "README").write_text("not a shard")
+    res = runner.invoke(
+        app, ["convert", str(tmp_path / "in"), "--out", str(tmp_path / "o"), "--no-progress"]
+    )
+    assert res.exit_code == 0, res.output
+    assert "2 shards converted (2 scenarios" in res.output
+
+
+def test_synth_then_convert(tmp_path: Path) -> None:
+    pytest.importorskip("womd_io.synthetic")
+    res = runner.invoke(
+        app,
+        [
+            "synth",
+            "--out",
+            str(tmp_path / "s"),
+            "--scenes",
+            "2",
+            "--shards",
+            "2",
+            "--seed",
+            "1",
+            "--preset",
+            "small",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(
+        app, ["convert", str(tmp_path / "s"), "--out", str(tmp_path / "o"), "--no-progress"]
+    )
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(app, ["info", str(tmp_path / "o"), "--json"])
+    assert json.loads(res.output)["scenarios"] == 2
+    res = runner.invoke(
+        app, ["synth", "--out", str(tmp_path / "t"), "--scenes", "1", "--preset", "nope"]
+    )
+    assert res.exit_code != 0 and "nope" in res.output

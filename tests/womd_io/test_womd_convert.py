@@ -11,6 +11,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import crc32c
 import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
@@ -95,10 +96,7 @@ def test_manifest(converted: Path, womd_sample_path: Path) -> None:
     entry = m["shards"][womd_sample_path.name]
     assert entry["status"] == "done" and entry["num_scenarios"] == 1 and entry["skipped"] == []
     assert entry["fingerprint"]["size"] == womd_sample_path.stat().st_size
-    assert (
-        entry["fingerprint"]["sha256"]
-        == "953f907b38e009ed5dfd34f8d33c3bfec3f815ddc66e68ac37eda6fec6510be3"
-    )
+    assert entry["fingerprint"]["crc32c"] == f"{crc32c.crc32c(womd_sample_path.read_bytes()):08x}"
     assert entry["rows"] == {
         "scenarios": 1,
         "tracks": 7553,
@@ -225,7 +223,7 @@ def test_resume_skips_done_shards_and_cleans_partial_state(
         if "s2" not in p.name:
             assert p.stat().st_mtime_ns == t  # untouched
     assert len(list(read_scenarios(out))) == 6
-    # touching a source keeps it done (same sha256); changing its bytes redoes it
+    # touching a source keeps it done (same content hash); changing its bytes redoes it
     os.utime(srcs[0], ns=(time.time_ns(), time.time_ns() + 10**9))
     assert [s.status for s in convert(srcs, out, progress=False).shards] == ["cached"] * 3
     make_shard(srcs[0], [sample_payload] * 2)
@@ -251,7 +249,7 @@ def test_resume_after_kill(tmp_path: Path, sample_payload: bytes) -> None:
         "--no-progress",
     ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 60
+    deadline = time.time() + 120
     killed = False
     while time.time() < deadline and proc.poll() is None:
         try:
@@ -259,10 +257,11 @@ def test_resume_after_kill(tmp_path: Path, sample_payload: bytes) -> None:
         except (ValueError, FileNotFoundError):
             done = 0
         if done >= 1:
-            proc.send_signal(signal.SIGKILL)
-            killed = True
             break
         time.sleep(0.02)
+    if proc.poll() is None:  # mid-run (or, on a very slow machine, before the first shard)
+        proc.send_signal(signal.SIGKILL)
+        killed = True
     proc.wait(timeout=60)
     first = len(load_manifest(out)["shards"])
     rep = convert(srcs, out, progress=False)
@@ -303,7 +302,9 @@ def test_synthetic_round_trip(tmp_path: Path) -> None:
     shards = synthetic.write_synthetic_shards(tmp_path / "syn", num_scenes=2, num_shards=1, seed=3)
     rep = convert(shards, tmp_path / "out", progress=False)
     assert rep.exit_code == 0 and rep.num_scenarios == 2
-    originals = [scenario_pb2.Scenario.FromString(p) for p in (r.payload for r in iter_records(shards[0]))]
+    originals = [
+        scenario_pb2.Scenario.FromString(p) for p in (r.payload for r in iter_records(shards[0]))
+    ]
     back = list(read_scenarios(tmp_path / "out"))
     assert [scenario_to_proto(s) for s in back] == originals
     for s, r in zip(back, iter_records(shards[0]), strict=True):
@@ -315,5 +316,7 @@ def test_batches_are_aligned_row_groups(tmp_path: Path, sample_payload: bytes) -
     rep = convert([src], tmp_path / "out", batch_size=2, progress=False)
     assert rep.exit_code == 0
     for t in TABLE_NAMES:
-        assert pq.ParquetFile(tmp_path / "out" / t / "b.tfrecord.parquet").metadata.num_row_groups == 3
+        assert (
+            pq.ParquetFile(tmp_path / "out" / t / "b.tfrecord.parquet").metadata.num_row_groups == 3
+        )
     assert [s.scenario_id for s in read_scenarios(tmp_path / "out")] == ["637f20cafde22ff8"] * 5

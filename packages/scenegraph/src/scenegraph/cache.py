@@ -161,14 +161,17 @@ def graph_to_batch(g: SceneGraph, schema: pa.Schema) -> pa.RecordBatch:
 
 
 def _np(col: pa.Array, dtype: type) -> np.ndarray:
-    flat = col.flatten() if isinstance(col, pa.ListArray) else col
+    # a single-row list column: its child array is exactly that row's values (offsets [0, n])
+    flat = col.values if isinstance(col, pa.ListArray) else col
     out: np.ndarray = flat.to_numpy(zero_copy_only=True)
     return out.astype(dtype, copy=False) if out.dtype != dtype else out
 
 
 def batch_to_graph(batch: pa.RecordBatch, shapes: dict[str, tuple[int, ...]]) -> SceneGraph:
     """Inverse of :func:`graph_to_batch` (arrays are views into ``batch``'s buffers)."""
-    cols = {name: batch.column(i) for i, name in enumerate(batch.schema.names)}
+    if batch.num_rows != 1:
+        raise CacheError(f"a cache record batch holds one scene, got {batch.num_rows} rows")
+    cols = dict(zip(batch.schema.names, batch.columns, strict=True))
     sid = str(cols["scenario_id"][0].as_py())
     na = int(cols["num_agents"][0].as_py())
     nl = int(cols["num_lanes"][0].as_py())

@@ -27,16 +27,17 @@ def edge_attr(
 
     ``src_pose`` / ``dst_pose`` ``[N, 3]`` float64 (x, y, heading) of the two node sets.
     """
-    ps = src_pose[src]
-    pd = dst_pose[dst]
-    c = np.cos(pd[:, 2])
-    s = np.sin(pd[:, 2])
-    dx = ps[:, 0] - pd[:, 0]
-    dy = ps[:, 1] - pd[:, 1]
-    dth = ps[:, 2] - pd[:, 2]
+    # trigonometry per node, not per edge: cos/sin of (theta_j - theta_i) by the angle-difference
+    # identities
+    cs, ss = np.cos(src_pose[:, 2]), np.sin(src_pose[:, 2])
+    cd, sd = np.cos(dst_pose[:, 2]), np.sin(dst_pose[:, 2])
+    c, s = cd[dst], sd[dst]
+    dx = src_pose[src, 0] - dst_pose[dst, 0]
+    dy = src_pose[src, 1] - dst_pose[dst, 1]
     out = np.empty((src.shape[0], 4), dtype=np.float32)
     out[:, 0] = c * dx + s * dy
     out[:, 1] = -s * dx + c * dy
-    out[:, 2] = np.cos(dth)
-    out[:, 3] = np.sin(dth)
+    cj, sj = cs[src], ss[src]
+    out[:, 2] = cj * c + sj * s
+    out[:, 3] = sj * c - cj * s
     return out

@@ -218,13 +218,19 @@ def fill_degenerate_headings(
     zero = np.flatnonzero(pieces.length <= 0.0)
     if zero.size == 0:
         return
-    index = {int(fid): i for i, fid in enumerate(poly.feature_id)}
+    order = np.argsort(poly.feature_id)
+    sorted_ids = poly.feature_id[order]
+
+    def lookup(fid: int) -> int | None:
+        k = int(np.searchsorted(sorted_ids, fid))
+        return int(order[k]) if k < sorted_ids.size and sorted_ids[k] == fid else None
+
     pts = pieces.points
     for node in zero.tolist():
         feat = lanes[int(pieces.lane[node])]
         heading = None
         for other in feat.entry_lanes:
-            j = index.get(int(other))
+            j = lookup(int(other))
             if j is not None and poly.length[j] > 0:
                 last = int(pieces.first_node[j] + pieces.num_pieces[j] - 1)
                 d = pts[last, -1] - pts[last, -2]
@@ -232,7 +238,7 @@ def fill_degenerate_headings(
                 break
         if heading is None:
             for other in feat.exit_lanes:
-                j = index.get(int(other))
+                j = lookup(int(other))
                 if j is not None and poly.length[j] > 0:
                     d = pts[int(pieces.first_node[j]), 1] - pts[int(pieces.first_node[j]), 0]
                     heading = math.atan2(d[1], d[0])

@@ -136,15 +136,20 @@ def _neighbour_pairs(
     order: I64,
 ) -> tuple[I64, I64]:
     """``(receiver node, neighbour node)`` pairs for the ``attr`` neighbour lists."""
-    entries = [(i, nb) for i, f in enumerate(lanes) for nb in getattr(f, attr)]
-    if not entries:
+    seqs = [getattr(f, attr) for f in lanes]
+    counts = np.fromiter((len(q) for q in seqs), dtype=np.int64, count=len(seqs))
+    if counts.sum() == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    owner = np.array([i for i, _ in entries], dtype=np.int64)
-    ids = np.array([nb.feature_id for _, nb in entries], dtype=np.int64)
+    owner = np.repeat(np.arange(len(seqs), dtype=np.int64), counts)
+    flat = [nb for q in seqs for nb in q]
+    ids = np.fromiter((nb.feature_id for nb in flat), dtype=np.int64, count=len(flat))
+    if np.all(pieces.num_pieces == 1):  # not cut: index ranges do not matter
+        tgt, ok = _lookup(sorted_ids, order, ids)
+        return pieces.first_node[owner[ok]], pieces.first_node[tgt[ok]]
     rng = np.array(
         [
             (nb.self_start_index, nb.self_end_index, nb.neighbor_start_index, nb.neighbor_end_index)
-            for _, nb in entries
+            for nb in flat
         ],
         dtype=np.int64,
     ).reshape(-1, 4)

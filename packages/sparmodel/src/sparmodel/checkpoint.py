@@ -16,7 +16,7 @@ import os
 import random
 import subprocess
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -24,14 +24,18 @@ from torch import nn
 
 from sparmodel.config import ModelConfig
 
+if TYPE_CHECKING:
+    from sparmodel.model import SparSceneModel
+
 CHECKPOINT_FORMAT = 1
 
 
 def unwrap(model: nn.Module) -> nn.Module:
     """The module inside DistributedDataParallel / torch.compile wrappers."""
-    while hasattr(model, "module") or hasattr(model, "_orig_mod"):
-        model = getattr(model, "module", None) or model._orig_mod
-    return model
+    inner: Any = model
+    while hasattr(inner, "module") or hasattr(inner, "_orig_mod"):
+        inner = getattr(inner, "module", None) or inner._orig_mod
+    return inner  # type: ignore[no-any-return]
 
 
 def git_revision(start: str | Path | None = None) -> str | None:
@@ -45,7 +49,10 @@ def git_revision(start: str | Path | None = None) -> str | None:
             return None
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=cwd, capture_output=True, text=True, timeout=10,
+            cwd=cwd,
+            capture_output=True,
+            text=True,
+            timeout=10,
         )
         suffix = "-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else ""
         return rev.stdout.strip() + suffix
@@ -55,7 +62,7 @@ def git_revision(start: str | Path | None = None) -> str | None:
 
 def rng_state() -> dict[str, Any]:
     """Python, numpy, torch (and CUDA) RNG states as weights_only-safe objects."""
-    np_state = np.random.get_state()
+    np_state: Any = np.random.get_state()  # noqa: NPY002 - the global state is what we restore
     state: dict[str, Any] = {
         "python": random.getstate(),
         "numpy": {
@@ -76,9 +83,14 @@ def set_rng_state(state: dict[str, Any]) -> None:
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     n = state["numpy"]
-    np.random.set_state(
-        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-         n["cached_gaussian"])
+    np.random.set_state(  # noqa: NPY002
+        (
+            n["kind"],
+            n["keys"].numpy().astype(np.uint32),
+            n["pos"],
+            n["has_gauss"],
+            n["cached_gaussian"],
+        )
     )
     torch.set_rng_state(state["torch"])
     if state.get("cuda") and torch.cuda.is_available():
@@ -151,7 +163,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 def load_model(
     path: str | Path, map_location: str | torch.device = "cpu"
-) -> tuple[nn.Module, ModelConfig]:
+) -> tuple[SparSceneModel, ModelConfig]:
     """``(SparSceneModel in eval mode, ModelConfig)`` from a checkpoint file."""
     from sparmodel.model import SparSceneModel
 

@@ -67,12 +67,27 @@ def train(
     from sparmodel.train import train as run_train
 
     cfg = TrainConfig(
-        cache=str(cache), out=str(out), val_cache=str(val_cache) if val_cache else None,
-        preset=preset, variant=variant, mode_scores=mode_scores,
-        model_overrides={"hidden": hidden} if hidden else {}, epochs=epochs,
-        batch_scenes=batch_scenes, max_nodes=max_nodes, lr=lr, weight_decay=weight_decay,
-        min_lr=min_lr, grad_clip=grad_clip or None, seed=seed, workers=workers, device=device,
-        amp=amp, resume=resume, stop_after=stop_after, max_steps_per_epoch=max_steps_per_epoch,
+        cache=str(cache),
+        out=str(out),
+        val_cache=str(val_cache) if val_cache else None,
+        preset=preset,
+        variant=variant,
+        mode_scores=mode_scores,
+        model_overrides={"hidden": hidden} if hidden else {},
+        epochs=epochs,
+        batch_scenes=batch_scenes,
+        max_nodes=max_nodes,
+        lr=lr,
+        weight_decay=weight_decay,
+        min_lr=min_lr,
+        grad_clip=grad_clip or None,
+        seed=seed,
+        workers=workers,
+        device=device,
+        amp=amp,
+        resume=resume,
+        stop_after=stop_after,
+        max_steps_per_epoch=max_steps_per_epoch,
         progress=progress,
     )
     try:

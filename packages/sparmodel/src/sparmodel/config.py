@@ -55,8 +55,14 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"ModelConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
-        for name in ("hidden", "heads", "decoder_hidden", "num_modes", "history_steps",
-                     "future_steps"):
+        for name in (
+            "hidden",
+            "heads",
+            "decoder_hidden",
+            "num_modes",
+            "history_steps",
+            "future_steps",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
         for name in ("til_layers", "l2a_layers", "a2a_layers", "ffn_mult"):
@@ -68,8 +74,14 @@ class ModelConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
-        for name in ("position_scale", "velocity_scale", "lane_scale", "edge_scale",
-                     "speed_limit_scale", "output_scale"):
+        for name in (
+            "position_scale",
+            "velocity_scale",
+            "lane_scale",
+            "edge_scale",
+            "speed_limit_scale",
+            "output_scale",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ModelConfig.{name} must be > 0, got {getattr(self, name)}")
 

@@ -49,6 +49,8 @@ class SceneDataset(Dataset[SceneGraph]):
         if self._cache is None:
             from scenegraph.cache import open_cache
 
+            if self.path is None:
+                raise RuntimeError("SceneDataset over in-memory graphs has no cache to open")
             self._cache = open_cache(self.path)
         return self._cache
 
@@ -194,7 +196,7 @@ def make_loader(
     sampler: SceneBatchSampler,
     workers: int = 0,
     pin_memory: bool = False,
-) -> DataLoader[GraphBatch]:
+) -> DataLoader[Any]:
     """A DataLoader that yields collated :class:`GraphBatch` objects."""
     return DataLoader(
         dataset,
@@ -212,5 +214,5 @@ def seed_everything(seed: int) -> None:
     import random
 
     random.seed(seed)
-    np.random.seed(seed % (2**32))
+    np.random.seed(seed % (2**32))  # noqa: NPY002 - seeds third-party users of the global RNG
     torch.manual_seed(seed)

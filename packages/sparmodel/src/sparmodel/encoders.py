@@ -36,6 +36,8 @@ class AgentEncoder(nn.Module):
     (length, width, height in m), ``object_type`` ``[Na]`` int64 -> ``[Na, hidden]``.
     """
 
+    inv_scale: torch.Tensor
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         h = config.hidden
@@ -110,6 +112,8 @@ class EdgeEncoder(nn.Module):
 
     ``attr`` ``[E, 4]``, ``relation`` int, ``kind`` ``[E]`` int64 -> ``[E, hidden]``.
     """
+
+    inv_scale: torch.Tensor
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()

@@ -53,8 +53,10 @@ def per_mode_errors(
     ``trajectories`` ``[S, M, F, 2]``, ``future`` ``[S, F, 2]``, ``future_valid`` ``[S, F]``.
     """
     err = F.smooth_l1_loss(
-        trajectories.float(), future.float().unsqueeze(1).expand_as(trajectories),
-        reduction="none", beta=1.0,
+        trajectories.float(),
+        future.float().unsqueeze(1).expand_as(trajectories),
+        reduction="none",
+        beta=1.0,
     ).sum(-1)  # [S, M, F]
     w = future_valid.to(err.dtype).unsqueeze(1)  # [S, 1, F]
     return (err * w).sum(-1) / w.sum(-1).clamp_min(1.0)
@@ -89,7 +91,8 @@ def trajectory_loss(
     sup = supervised_mask(visible, future_valid)
     idx = torch.nonzero(sup).squeeze(1)
     errors = per_mode_errors(
-        trajectories.index_select(0, idx), future.index_select(0, idx),
+        trajectories.index_select(0, idx),
+        future.index_select(0, idx),
         future_valid.index_select(0, idx),
     )
     per_agent, best = errors.min(dim=-1) if idx.numel() else (errors.sum(-1), idx)

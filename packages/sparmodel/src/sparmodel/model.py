@@ -53,7 +53,10 @@ class TrajectoryDecoder(nn.Module):
         if config.mode_scores:
             # no output bias: a bias shared by all modes cancels in the softmax
             self.score = nn.Sequential(
-                nn.Linear(d, d // 2), nn.LayerNorm(d // 2), nn.ReLU(), nn.Linear(d // 2, 1, bias=False)
+                nn.Linear(d, d // 2),
+                nn.LayerNorm(d // 2),
+                nn.ReLU(),
+                nn.Linear(d // 2, 1, bias=False),
             )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -70,6 +73,8 @@ class SparSceneModel(nn.Module):
     (``A2L``, agent -> lane), L2A (``L2A``, lane -> agent) and A2A (``A2A``); ``AL+G12`` drops A2A;
     ``AL+G2`` keeps only L2A. A dropped stage passes its input feature on to the decoder.
     """
+
+    decoder_of_type: torch.Tensor
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -93,7 +98,9 @@ class SparSceneModel(nn.Module):
             "decoder_of_type", torch.tensor(DECODER_OF_TYPE, dtype=torch.int64), persistent=False
         )
 
-    def _edges(self, batch: GraphBatch, name: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _edges(
+        self, batch: GraphBatch, name: str
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         es = batch.edges[name]
         return es.edge_index, es.ptr, self.edge_encoder(es.attr, RELATION_IDS[name], es.kind)
 

@@ -83,7 +83,9 @@ class TrainConfig:
         if self.batch_scenes <= 0:
             raise ValueError(f"TrainConfig.batch_scenes must be positive, got {self.batch_scenes}")
         if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
-            raise ValueError(f"TrainConfig: need 0 <= min_lr <= lr, lr > 0 ({self.min_lr}, {self.lr})")
+            raise ValueError(
+                f"TrainConfig: need 0 <= min_lr <= lr, lr > 0 ({self.min_lr}, {self.lr})"
+            )
 
     def model_config(self) -> ModelConfig:
         overrides = dict(self.model_overrides)
@@ -164,7 +166,11 @@ def train_step(
     else:
         out = model(batch)
     lo = trajectory_loss(
-        out.trajectories, batch.future, batch.future_valid, batch.visible, out.scores,
+        out.trajectories,
+        batch.future,
+        batch.future_valid,
+        batch.visible,
+        out.scores,
         score_weight=score_weight,
     )
     reg_sum, n = _all_reduce_sum([float(lo.regression_sum), float(lo.num_supervised)], device)
@@ -192,15 +198,19 @@ def train_step(
         scaler.update()
     else:
         if not math.isfinite(gn):
-            raise NonFiniteLossError(f"non-finite gradient norm ({gn}) {where}; scenes of the "
-                                     f"batch: {', '.join(batch.scenario_ids)}")
+            raise NonFiniteLossError(
+                f"non-finite gradient norm ({gn}) {where}; scenes of the "
+                f"batch: {', '.join(batch.scenario_ids)}"
+            )
         optimizer.step()
     return StepStats(loss=loss_value, num_supervised=int(n), grad_norm=gn)
 
 
 @torch.no_grad()
 def evaluate_loss(
-    model: nn.Module, batches: Iterable[GraphBatch], device: torch.device,
+    model: nn.Module,
+    batches: Iterable[GraphBatch],
+    device: torch.device,
     autocast_dtype: torch.dtype | None = None,
 ) -> dict[str, float]:
     """Validation loss plus minADE / minFDE over the 6 modes (all 80 steps, valid-masked; not the
@@ -292,10 +302,13 @@ class _Progress:
             )
 
             self.bar = Progress(
-                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
                 TextColumn("loss {task.fields[loss]:.4f}"),
                 TextColumn("{task.fields[rate]:.1f} scenes/s"),
-                TimeElapsedColumn(), TimeRemainingColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
             )
             self.bar.start()
 
@@ -349,8 +362,13 @@ def train(
         train_set = SceneDataset(cfg.cache)
     sizes = train_set.node_counts() if cfg.max_nodes is not None else len(train_set)
     sampler = SceneBatchSampler(
-        sizes, cfg.batch_scenes, cfg.max_nodes, shuffle=True, seed=cfg.seed,
-        num_replicas=world, rank=rank,
+        sizes,
+        cfg.batch_scenes,
+        cfg.max_nodes,
+        shuffle=True,
+        seed=cfg.seed,
+        num_replicas=world,
+        rank=rank,
     )
     steps_per_epoch = len(sampler.rank_batches())
     if cfg.max_steps_per_epoch is not None:
@@ -382,7 +400,8 @@ def train(
     ddp_model: nn.Module = model
     if world > 1:
         ddp_model = nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None,
+            model,
+            device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=False,
         )
 
@@ -391,7 +410,11 @@ def train(
         val_set = SceneDataset(cfg.val_cache)
     if val_set is not None:
         val_sampler = SceneBatchSampler(
-            len(val_set), cfg.batch_scenes, shuffle=False, num_replicas=world, rank=rank,
+            len(val_set),
+            cfg.batch_scenes,
+            shuffle=False,
+            num_replicas=world,
+            rank=rank,
         )
         val_loader = make_loader(val_set, val_sampler, cfg.workers, device.type == "cuda")
 
@@ -413,7 +436,12 @@ def train(
                     break
                 batch = batch.to(device, non_blocking=True)
                 stats = train_step(
-                    ddp_model, batch, optimizer, cfg.grad_clip, amp_dtype, scaler,
+                    ddp_model,
+                    batch,
+                    optimizer,
+                    cfg.grad_clip,
+                    amp_dtype,
+                    scaler,
                     cfg.score_weight,
                     where=f"at epoch {epoch + 1}/{cfg.epochs} step {step} (rank {rank}; last good checkpoint: "
                     f"{saved_path if saved_path else 'none'})",
@@ -445,9 +473,16 @@ def train(
                         if k != "epoch":
                             writer.add_scalar(k, v, epoch + 1)
                 path = save_checkpoint(
-                    out / f"checkpoint_epoch{epoch + 1:03d}.pt", model, model_cfg, optimizer,
-                    scheduler, epoch + 1, global_step, sampler.state_dict(),
-                    dataclasses.asdict(cfg), record,
+                    out / f"checkpoint_epoch{epoch + 1:03d}.pt",
+                    model,
+                    model_cfg,
+                    optimizer,
+                    scheduler,
+                    epoch + 1,
+                    global_step,
+                    sampler.state_dict(),
+                    dataclasses.asdict(cfg),
+                    record,
                 )
                 os.replace(_copy(path, out / f".{LAST_CHECKPOINT}.tmp"), last_path)
                 saved_path = last_path

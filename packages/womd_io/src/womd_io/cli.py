@@ -28,7 +28,7 @@ app = typer.Typer(
 )
 def convert(
     src: list[Path] = typer.Argument(
-        ..., help="TFRecord shards (plain or gzip) of WOMD Scenario protos."
+        ..., help="TFRecord shards (plain or gzip) of WOMD Scenario protos, or folders of them."
     ),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; reruns resume)."),
     workers: int = typer.Option(
@@ -54,7 +54,10 @@ def convert(
     if on_error not in ("fail", "skip"):
         raise typer.BadParameter("must be 'fail' or 'skip'", param_hint="--on-error")
     mode: OnError = "skip" if on_error == "skip" else "fail"
-    report = run_convert(src, out, workers=workers, on_error=mode, batch_size=batch_size, progress=progress)
+    src = _expand_sources(src)
+    report = run_convert(
+        src, out, workers=workers, on_error=mode, batch_size=batch_size, progress=progress
+    )
     done = [s for s in report.shards if s.status == "done"]
     cached = [s for s in report.shards if s.status == "cached"]
     failed = [s for s in report.shards if s.status == "failed"]
@@ -73,6 +76,22 @@ def convert(
         f"{len(cached)} already done, {len(failed)} failed, {todo} not started, {skipped} records skipped"
     )
     raise typer.Exit(report.exit_code)
+
+
+def _expand_sources(src: list[Path]) -> list[Path]:
+    """Folders stand for the TFRecord files in them (names containing ``.tfrecord``)."""
+    out: list[Path] = []
+    for p in src:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and ".tfrecord" in q.name)
+            if not found:
+                raise typer.BadParameter(
+                    f"{p}: no *.tfrecord* files in this folder", param_hint="SRC"
+                )
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
 
 
 def _parquet_info(path: Path) -> dict[str, Any]:
@@ -196,11 +215,20 @@ def synth(
     scenes: int = typer.Option(..., "--scenes", "-n", min=1, help="Number of scenes."),
     shards: int = typer.Option(1, "--shards", "-k", min=1, help="Number of TFRecord shards."),
     seed: int = typer.Option(0, "--seed", "-s", help="Random seed (same seed, same bytes)."),
+    preset: str = typer.Option(
+        "womd", "--preset", help="SynthConfig preset: womd (WOMD-sized) or small."
+    ),
 ) -> None:
     """Write synthetic WOMD-schema scenes as Scenario TFRecord shards (deterministic per seed)."""
-    from womd_io.synthetic import write_synthetic_shards
+    from womd_io.synthetic import SynthConfig, write_synthetic_shards
 
-    paths = write_synthetic_shards(out, num_scenes=scenes, num_shards=shards, seed=seed)
+    try:
+        config = SynthConfig.preset(preset)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--preset") from None
+    paths = write_synthetic_shards(
+        out, num_scenes=scenes, num_shards=shards, seed=seed, config=config
+    )
     for p in paths:
         typer.echo(str(p))
     typer.echo(f"{scenes} scenes in {len(paths)} shard(s) under {out}")

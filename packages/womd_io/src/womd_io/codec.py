@@ -770,17 +770,21 @@ def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
         while q < z and b[q] != 0x1A:
             q = track_field(g, q)
         pos[g] = q
+    # pos_{k+1} = pos_k + 2 + length byte; checked afterwards in one go (every start must be
+    # a 0x1a tag with a 1-byte length inside its track: then, by induction, the chain is right)
     starts = np.zeros((t, n), np.int64)
-    last = buf.shape[0] - 2
     for k in range(t):
-        if (pos >= tz).any():
-            raise _Fallback("track has fewer states than timestamps")
-        pc = np.minimum(pos, last)
-        ln = buf[pc + 1]
-        if not ((buf[pc] == 0x1A) & (ln < 0x80)).all():
-            raise _Fallback("state records not contiguous or longer than 127 bytes")
-        starts[k] = pos + 2
-        pos = pos + 2 + ln
+        starts[k] = pos
+        pos = pos + 2 + buf.take(pos + 1, mode="clip")
+    if n and t:
+        lens = buf.take(starts + 1, mode="clip")
+        if not (
+            (starts + 2 <= tz).all()
+            and (buf.take(starts, mode="clip") == 0x1A).all()
+            and (lens < 0x80).all()
+            and (pos <= tz).all()
+        ):
+            raise _Fallback("state records not contiguous, short or longer than 127 bytes")
     for g in range(n):
         q, z = int(pos[g]), int(tz[g])
         while q < z:
@@ -789,10 +793,8 @@ def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
             q = track_field(g, q)
         if q != z:
             raise _Fallback("track overrun")
-    st = starts.T.reshape(-1)
+    st = (starts.T + 2).reshape(-1)
     en = st + buf[st - 1].astype(np.int64)
-    if n and (en > tz.repeat(t)).any():
-        raise _Fallback("state overruns its track")
     off, pres = _decode_fixed_records(buf, st, en, _STATE_TABLE, 12)
     shape = (n, t)
     cols: dict[str, Any] = {}
@@ -919,6 +921,17 @@ def _decode_features(b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]) ->
     for i, (a, z) in enumerate(feats):
         fid = 0
         kind: MapFeatureKind | None = None
+        if b[a] == 0x08:  # canonical: id, then one feature_data member filling the rest
+            fid, q = _read_varint(b, a + 1)
+            tag = b[q]
+            if tag & 7 == _WT_LEN and tag >> 3 in _KIND_BY_FIELD:
+                ln, va = _read_varint(b, q + 1)
+                if va + ln == z:
+                    ids.append(_signed(fid))
+                    kinds.append(_KIND_BY_FIELD[tag >> 3])
+                    sa[i], sz[i] = va, z
+                    continue
+            fid = 0
         for fnum, wt, va, vz in _fields(b, a, z):
             if fnum == 1 and wt == _WT_VARINT:
                 fid = _signed(vz)

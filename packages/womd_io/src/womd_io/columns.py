@@ -69,7 +69,12 @@ class NeighborColumns:
         bo = self.boundary_offsets
         return tuple(
             LaneNeighbor(
-                r[0], r[1], r[2], r[3], r[4], _boundaries(self.boundary_rows, int(bo[k]), int(bo[k + 1]))
+                r[0],
+                r[1],
+                r[2],
+                r[3],
+                r[4],
+                _boundaries(self.boundary_rows, int(bo[k]), int(bo[k + 1])),
             )
             for k, r in zip(range(a, z), self.rows[a:z].tolist(), strict=True)
         )

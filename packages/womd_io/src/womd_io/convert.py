@@ -11,7 +11,7 @@ Output layout of ``out_dir``::
 Every file is written under a temporary name (``.<name>.tmp-<pid>``) and renamed when the
 shard is complete; the manifest, rewritten atomically after each shard, is the commit
 record. A rerun skips shards whose manifest entry is ``done`` with a matching source
-fingerprint (size and mtime, or the SHA-256 when those differ) and whose files exist, and
+fingerprint (size and mtime, or the content CRC-32C when the mtime differs) and whose files exist, and
 removes temporary files a killed run left behind.
 
 Exit codes of :func:`convert` (``ConvertReport.exit_code``): 0 all records converted,
@@ -22,7 +22,6 @@ Exit codes of :func:`convert` (``ConvertReport.exit_code``): 0 all records conve
 from __future__ import annotations
 
 import concurrent.futures as cf
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -34,6 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import crc32c
 import pyarrow.parquet as pq
 
 from womd_io.codec import DecodeError, decode_scenario_columns
@@ -100,16 +100,21 @@ class ConvertReport:
 
 
 def fingerprint(path: str | os.PathLike[str], with_hash: bool = True) -> dict[str, Any]:
-    """``{"size", "mtime_ns", "sha256"}`` of a source file (``sha256`` only with ``with_hash``)."""
+    """``{"size", "mtime_ns", "crc32c"}`` of a source file (the hash only with ``with_hash``).
+
+    The content hash is the CRC-32C of the whole file as 8 hex digits: hardware-accelerated
+    (about 0.1 ms per MB here, against 0.85 ms for SHA-256), and a fingerprint for
+    detecting changed sources, not a security measure.
+    """
     p = Path(path)
     st = p.stat()
     out: dict[str, Any] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
     if with_hash:
-        h = hashlib.sha256()
+        crc = 0
         with open(p, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 22), b""):
-                h.update(chunk)
-        out["sha256"] = h.hexdigest()
+                crc = crc32c.crc32c(chunk, crc)
+        out["crc32c"] = f"{crc:08x}"
     return out
 
 
@@ -208,7 +213,7 @@ def convert_shard(
                 res.num_records += 1
                 try:
                     scn, cols = decode_scenario_columns(rec.payload)
-                except DecodeError as exc:
+                except (DecodeError, ValueError) as exc:  # ValueError: contract validation
                     err = RecordError(src, rec.index, rec.offset, str(exc))
                     if on_error == "fail":
                         raise err from None
@@ -277,10 +282,13 @@ def _is_done(entry: dict[str, Any] | None, src: Path, out: Path, name: str, on_e
         return False
     if cur["mtime_ns"] == old.get("mtime_ns"):
         return True
-    return fingerprint(src)["sha256"] == old.get("sha256")
+    return bool(fingerprint(src)["crc32c"] == old.get("crc32c"))
 
 
 def _clean_temp(out: Path) -> None:
+    """Remove temporary files a killed run left (table files and manifest)."""
+    for p in out.glob(f".{MANIFEST_NAME}.*.tmp"):
+        p.unlink(missing_ok=True)
     for t in TABLE_NAMES:
         d = out / t
         if d.is_dir():

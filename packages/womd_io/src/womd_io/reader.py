@@ -56,7 +56,9 @@ def read_scenarios(path: str | os.PathLike[str]) -> Iterator[Scenario]:
             if len(groups) == 1:
                 # files written by convert: row group i of every table holds the same batch
                 for i in range(groups.pop()):
-                    yield from scenarios_from_tables({t: pf.read_row_group(i) for t, pf in pfs.items()})
+                    yield from scenarios_from_tables(
+                        {t: pf.read_row_group(i) for t, pf in pfs.items()}
+                    )
             else:
                 yield from scenarios_from_tables({t: pf.read() for t, pf in pfs.items()})
         except ValueError as exc:

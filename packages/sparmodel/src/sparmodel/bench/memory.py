@@ -92,6 +92,9 @@ def cpu_peak_memory(
         graph_path = save_graph(graph, Path(tmpdir.name) / "batch.npz")
     else:
         graph_path = Path(graph)
+    for what, f in (("batch", graph_path), ("model", Path(model_file))):
+        if not f.is_file():
+            raise FileNotFoundError(f"memory probe: {what} file {f} does not exist")
     try:
         cmd = [
             sys.executable,

@@ -99,6 +99,10 @@ def markdown_table(result: dict[str, Any]) -> str:
         md += line("Timed runs", [str(c["latency"]["runs"]) for c in cells])
         md += line(f"Peak memory (GiB, {mem_kind})", [_mem_gib(c) for c in cells])
         md += line(
+            "Forward working memory (MiB, peak minus before)",
+            [_fmt(c["memory"]["forward_mb"], 0) if c.get("memory") else "-" for c in cells],
+        )
+        md += line(
             "Output shape", ["[" + ", ".join(map(str, c["output_shape"])) + "]" for c in cells]
         )
         if v != "sparse":
@@ -216,6 +220,8 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
             )
     m = result["machine"]
     dev = m.get("gpu_name") or f"CPU: {m['cpu_model']}, {m['torch_threads']} threads"
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
     for ax, ylabel in (
         (ax1, "forward latency (ms, median; band to p90)"),
         (ax2, f"peak memory (GiB, {_memory_kind(result)})"),
@@ -224,8 +230,14 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
         ax.set_yscale("log")
         ax.set_xlabel("agents in the batch")
         ax.set_ylabel(ylabel)
+        for axis in (ax.xaxis, ax.yaxis):
+            axis.set_major_formatter(ScalarFormatter())
+            axis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "not measured", transform=ax.transAxes, ha="center")
     for r in rows:
         ax1.annotate(f"{r['scenes']} sc.", (r["agents"], r["variants"]["sparse"]["latency"]["median_ms"]),
                      textcoords="offset points", xytext=(4, -10), fontsize=7)  # fmt: skip

@@ -155,9 +155,7 @@ def prepare_synthetic(source: SceneSource, log: Log = lambda s: None) -> ScenePo
             _clear(d)
         log(f"generating {source.num_scenes} synthetic scenes (seed {source.seed})")
         t0 = time.perf_counter()
-        write_synthetic_shards(
-            tf_dir, source.num_scenes, num_shards, source.seed, config=synth_cfg
-        )
+        write_synthetic_shards(tf_dir, source.num_scenes, num_shards, source.seed, config=synth_cfg)
         timings["synth"] = time.perf_counter() - t0
         record = {"synth": want}
         _write_json(record_path, record)

@@ -374,11 +374,11 @@ class _Builder:
                 e1 = point(sb - box_b) + side * nrm * rd.half
                 edges[side] = self._add_line(line(e0, e1), int(RoadEdgeType.ROAD_EDGE_BOUNDARY), True)
                 if not rd.arterial:
-                    k0 = point(lo) + side * nrm * (rd.half + 1.2)
-                    k1 = point(hi) + side * nrm * (rd.half + 1.2)
+                    k0 = point(lo) + side * nrm * (rd.half + 1.0)
+                    k1 = point(hi) + side * nrm * (rd.half + 1.0)
                     self.kerbs.append((k0, k1, side * 1.0))
-                s0 = point(sa + box_a) + side * nrm * (rd.half + 2.5)
-                s1 = point(sb - box_b) + side * nrm * (rd.half + 2.5)
+                s0 = point(sa + box_a) + side * nrm * (rd.half + 3.5)
+                s1 = point(sb - box_b) + side * nrm * (rd.half + 3.5)
                 self.sidewalks.append((s0, s1))
             for direction in (+1, -1):
                 u = axis * direction
@@ -533,8 +533,8 @@ class _Builder:
             poly = np.stack([c + e * d0 - f * ext, c + e * d0 + f * ext, c + e * d1 + f * ext, c + e * d1 - f * ext])  # fmt: skip
             dm = 0.5 * (d0 + d1)
             self.crosswalks.append(
-                CrosswalkPlan(self.warp(poly), self.warp(c + e * dm - f * (ext + 2.0)),
-                              self.warp(c + e * dm + f * (ext + 2.0)), idx, leg)
+                CrosswalkPlan(self.warp(poly), self.warp(c + e * dm - f * (ext + 2.9)),
+                              self.warp(c + e * dm + f * (ext + 2.9)), idx, leg)
             )  # fmt: skip
         # road edges around the box: corner arcs between present neighbouring legs, a straight
         # kerb across a missing leg

@@ -48,13 +48,15 @@ class SceneTruth:
     ``accel`` ``[N, T]`` its longitudinal acceleration; ``leader`` ``[N, T]`` the track index of
     the agent ahead along its route within 80 m (-1 none or not a track) and ``leader_accel``
     ``[N, T]`` that leader's acceleration (NaN without a leader, also when the leader is not a
-    track); ``lane_changes`` counts the lane changes of the whole simulation.
+    track); ``speed`` ``[N, T]`` the true speed of every agent; ``lane_changes`` counts the lane
+    changes of the whole simulation.
     """
 
     kind: npt.NDArray[np.int8]
     exists: B
     lane: I64
     accel: F64
+    speed: F64
     leader: I64
     leader_accel: F64
     lane_changes: int
@@ -294,6 +296,7 @@ def generate_scene(seed: int, config: SynthConfig | None = None, index: int = 0)
     )
     truth = SceneTruth(
         kind=kind[keep], exists=exists[:, keep].T.copy(), lane=t_lane, accel=t_acc,
+        speed=np.hypot(vel_k[..., 0], vel_k[..., 1]),
         leader=t_lead, leader_accel=t_lacc, lane_changes=traffic.lane_changes,
     )  # fmt: skip
     return SyntheticScene(scn, truth)

@@ -56,6 +56,7 @@ STOP_WAIT = 1.0  # s at an all-way stop line before the vehicle may go
 MAX_DECEL = 8.0
 
 
+
 @dataclass(frozen=True)
 class TrafficSim:
     """Lane-follower trajectories over all simulated steps ``T`` (``N`` agents).
@@ -259,6 +260,12 @@ def simulate_traffic(
     v = np.zeros(n)
     lim_spawn = np.minimum(cyc_speed, vfac * speed_limit[np.where(lane < pad, lane, spawn_lane)])
     v[:n0] = lim_spawn[:n0] * rng.uniform(0.4, 1.0, n0)
+    # agents that start in front of a stop line (stop sign or red light) start slower, as if
+    # already braking for it: the speed scales with the distance to the line (full at 40 m)
+    nx = route[:n0, 1]
+    controlled = stop_ctrl[nx] | signals.red[0][np.where(nx >= 0, nx, 0)] & (nx >= 0)
+    to_line = tab.length[lane0] - s_init
+    v[:n0] = np.where(controlled, v[:n0] * np.clip(to_line / 40.0, 0.0, 1.0), v[:n0])
     v_arrive = lim_spawn * rng.uniform(0.7, 1.0, n)
     active = np.zeros(n, dtype=bool)
     active[:n0] = True
@@ -294,12 +301,12 @@ def simulate_traffic(
     # ---- outputs -------------------------------------------------------------------------
     out_lane = np.full((steps, n), -1, dtype=np.int64)
     out_s = np.zeros((steps, n))
-    out_d = np.zeros((steps, n))
     out_v = np.zeros((steps, n))
     out_a = np.zeros((steps, n))
     out_leader = np.full((steps, n), -1, dtype=np.int64)
     out_gap = np.full((steps, n), np.inf)
     n_lc = 0
+    events: list[tuple[int, int, float, float]] = []  # lane changes: agent, step, duration, d0
     agents = np.arange(n)
     lane_ids = np.arange(nl + 1) * KEY
 
@@ -364,32 +371,34 @@ def simulate_traffic(
         # ---- standing obstacles: red / yellow lights, stop lines, pedestrians --------------
         must = red[t][ahead] | cache.stop[:, 1:] & (released[:, None] != ahead)
         must |= yellow[t][ahead] & (d_line - half_len[:, None] > (v * v / (2 * YELLOW_DECEL))[:, None])
-        obst = np.where(must, d_line, np.inf).min(axis=1) - half_len - 0.5
+        # IDM keeps s0 to a standing obstacle: shift obstacles by s0 so that the front stops
+        # about 1 m before a stop line and 1.5 m before a crosswalk
+        obst = np.where(must, d_line, np.inf).min(axis=1) - half_len - 1.0
         d_cw = cache.cw - s[:, None]
         d_cw = np.where(occ_pad[t][cache.cw_row] & (d_cw > 0.5), d_cw, np.inf).min(axis=1)
-        gap_obs = np.minimum(obst, d_cw - half_len - 1.0)
+        gap_obs = np.minimum(obst, d_cw - half_len - 1.5) + s0
 
         # ---- IDM (the stronger of the leader and obstacle interaction terms) -----------------
-        s_l = s0 + np.maximum(0.0, v * t_head + v * dv / sqrt_ab2)
-        s_o = s0 + v * t_head + v * v / sqrt_ab2
-        inter = np.maximum(
-            np.where(np.isfinite(gap), (s_l / np.maximum(gap, 0.1)) ** 2, 0.0),
-            np.where(np.isfinite(gap_obs), (s_o / np.maximum(gap_obs, 0.1)) ** 2, 0.0),
-        )
-        free = np.maximum(a_max * (1.0 - (v / v0) ** 4), -b_comf)
+        # (an infinite gap gives a zero interaction term)
+        s_l = s0 + np.maximum(0.0, v * (t_head + dv / sqrt_ab2))
+        s_o = s0 + v * (t_head + v / sqrt_ab2)
+        inter = np.maximum(s_l / np.maximum(gap, 0.1), s_o / np.maximum(gap_obs, 0.1)) ** 2
+        r = (v / v0) ** 2
+        free = np.maximum(a_max * (1.0 - r * r), -b_comf)
         acc = np.clip(free - a_max * inter, -MAX_DECEL, a_max)
 
         # ---- all-way stops: register stops, release first come first served --------------
         if any_stop:
             nx1 = route[:, 1]
-            at_line = active & stop_ctrl[nx1] & (d_line[:, 0] - half_len < 3.0) & (v < 0.3)
+            at_line = active & stop_ctrl[nx1] & (d_line[:, 0] - half_len < 2.5) & (v < 0.3)
             stop_time = np.where(at_line & np.isinf(stop_time), now, stop_time)
             waiting = np.flatnonzero(active & stop_ctrl[nx1] & (released != nx1)
                                      & (now - stop_time >= STOP_WAIT))  # fmt: skip
             if waiting.size:
                 on_conn = active & tab.is_connector[np.minimum(lane, nl - 1)] & (lane < pad)
                 on_conn &= s < 0.5 * lane_len[lane]  # past half-way it has cleared the crossing
-                busy = np.concatenate([lane[on_conn], released[released >= 0]])
+                pend = active & (released >= 0) & (released == nx1)  # released, not yet entered
+                busy = np.concatenate([lane[on_conn], released[pend]])
                 for i in waiting[np.argsort(stop_time[waiting], kind="stable")]:
                     c = nx1[i]
                     if busy.size == 0 or not conflict[c, busy].any():
@@ -397,15 +406,12 @@ def simulate_traffic(
                         busy = np.append(busy, c)
 
         # ---- record this step ---------------------------------------------------------------
-        out_lane[t] = np.where(active, lane, -1)
+        out_lane[t] = lane
         out_s[t] = s
-        prog = np.where(lc_left > 0, 1.0 - lc_left / lc_total, 1.0)
-        out_d[t] = lc_d0 * (1.0 - prog * prog * (3.0 - 2.0 * prog)) + bias * cyc_off[lane]
         out_v[t] = v
         out_a[t] = acc
-        close = active & (lead >= 0) & (gap < 80.0)
-        out_leader[t] = np.where(close, lead, -1)
-        out_gap[t] = np.where(close, gap, np.inf)
+        out_leader[t] = lead
+        out_gap[t] = gap
 
         # ---- discretionary lane changes (few candidates per step) -------------------------
         lc_cand = np.flatnonzero(
@@ -421,6 +427,7 @@ def simulate_traffic(
                 ghost_off, rng,
             )  # fmt: skip
             if sel.size:
+                events.extend((int(i), t, float(lc_total[i]), float(lc_d0[i])) for i in sel)
                 route[sel] = routes.walk(lane[sel])
                 refresh(sel)
                 n_lc += int(sel.size)
@@ -451,7 +458,18 @@ def simulate_traffic(
             over = over[s[over] >= lane_len[lane[over]]]
 
     # ---- positions and headings of every recorded state at once ----------------------------
-    valid = out_lane >= 0
+    valid = out_lane < pad
+    out_lane = np.where(valid, out_lane, -1)
+    close = valid & (out_leader >= 0) & (out_gap < 80.0)
+    out_leader = np.where(close, out_leader, -1)
+    out_gap = np.where(close, out_gap, np.inf)
+    # lateral offsets: lane-change blends (smoothstep) and the cyclists' bias to the right
+    out_d = np.where(valid, bias[None, :] * cyc_off[np.where(valid, out_lane, pad)], 0.0)
+    tt = np.arange(steps)
+    for i, t_start, dur, d0 in events:
+        # recorded before the change at step t_start; on the new lane from the next step
+        prog = np.clip((tt[t_start + 1 :] - t_start) * dt / dur, 0.0, 1.0)
+        out_d[t_start + 1 :, i] += d0 * (1.0 - prog * prog * (3.0 - 2.0 * prog))
     li = np.where(valid, out_lane, 0)
     xy, hdg = tab.locate(li.reshape(-1), out_s.reshape(-1))
     xy = xy.reshape(steps, n, 2)

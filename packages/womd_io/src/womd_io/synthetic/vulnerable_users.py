@@ -88,7 +88,7 @@ def simulate_pedestrians(
             if rng.random() < 0.5:
                 s0, s1 = s1, s0
             w = rng.uniform(0.05, 0.95)
-            start = s0 + w * (s1 - s0) + rng.normal(0.0, 0.4, size=2)
+            start = s0 + w * (s1 - s0) + rng.normal(0.0, 0.25, size=2)
             d = s1 - s0
             d = d / max(np.hypot(*d), 1e-9)
             far = float(np.hypot(*(s1 - start)))
@@ -148,16 +148,19 @@ def conflict_occupancy(net: RoadNetwork, peds: PedestrianSim) -> B:
     nc = net.conflict_lane.shape[0]
     if nc == 0 or peds.num == 0:
         return np.zeros((steps, nc), dtype=bool)
-    users = np.flatnonzero(peds.crosswalk >= 0)
-    if users.size == 0:
+    # only (conflict point, pedestrian) pairs on the same crosswalk matter
+    pc, pu = np.nonzero(net.conflict_crosswalk[:, None] == peds.crosswalk[None, :])
+    if pc.size == 0:
         return np.zeros((steps, nc), dtype=bool)
-    same = net.conflict_crosswalk[:, None] == peds.crosswalk[None, users]  # [C, U]
-    radius = 0.5 * net.table.width[net.conflict_lane] + 1.8  # [C]
-    d = peds.xy[:, None, users, :] - net.conflict_xy[None, :, None, :]  # [T, C, U, 2]
-    close = (d[..., 0] ** 2 + d[..., 1] ** 2) < radius[None, :, None] ** 2
-    moving = np.hypot(peds.vel[:, users, 0], peds.vel[:, users, 1]) > 0.2  # [T, U]
-    on = peds.on_crosswalk[:, users] | moving
-    return np.any(close & same[None] & on[:, None, :], axis=2)
+    radius = 0.5 * net.table.width[net.conflict_lane[pc]] + 1.8  # [Q]
+    d = peds.xy[:, pu, :] - net.conflict_xy[None, pc, :]  # [T, Q, 2]
+    close = (d[..., 0] ** 2 + d[..., 1] ** 2) < radius[None, :] ** 2
+    moving = np.hypot(peds.vel[:, pu, 0], peds.vel[:, pu, 1]) > 0.2  # [T, Q]
+    hit = close & (peds.on_crosswalk[:, pu] | moving)
+    out = np.zeros((steps, nc), dtype=bool)
+    tt, qq = np.nonzero(hit)
+    out[tt, pc[qq]] = True
+    return out
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# One prepared GPU benchmark run of `sparmodel bench` (issue 6). No network; < 8 minutes.
+#
+#   tools/bench_gpu.sh OUT_DIR
+#
+# Writes into OUT_DIR: gpu.txt (nvidia-smi card name, memory, driver), env.txt, fp32/ and
+# bf16/ (bench.json, bench.md, bench.png), profile_80.txt (module times and op table of the
+# 80-scene forward), log.txt. Scenes come from the real pipeline (synthetic shards -> Parquet
+# -> graph cache) under OUT_DIR/data, or from $BENCH_SOURCE (a graph cache) when set.
+# Uses the repository's .venv (or $PYTHON). Without a CUDA device it falls back to a short CPU
+# run so the script itself can be checked anywhere (the result then says device cpu).
+set -uo pipefail
+
+if [[ $# -ne 1 ]]; then
+    echo "usage: $0 OUT_DIR" >&2
+    exit 2
+fi
+OUT="$1"
+mkdir -p "$OUT"
+OUT="$(cd "$OUT" && pwd)"
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$REPO"
+PY="${PYTHON:-$REPO/.venv/bin/python}"
+if [[ ! -x "$PY" ]]; then
+    echo "no python at $PY (run 'uv sync' first or set PYTHON)" >&2
+    exit 2
+fi
+export PYTHONWARNINGS=ignore
+LOG="$OUT/log.txt"
+: > "$LOG"
+START=$(date +%s)
+say() { echo "[$(( $(date +%s) - START ))s] $*" | tee -a "$LOG"; }
+
+{
+    echo "date_utc: $(date -u +%Y-%m-%dT%H:%M:%SZ)"
+    echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo unknown) $(git status --porcelain 2>/dev/null | wc -l) changed files"
+    echo "cpu: $(lscpu 2>/dev/null | sed -n 's/^Model name: *//p')"
+    "$PY" -c 'import torch, torch_geometric as pyg; print("torch", torch.__version__, "cuda", torch.version.cuda, "pyg", pyg.__version__); print("cuda_available", torch.cuda.is_available())'
+} > "$OUT/env.txt" 2>&1
+
+if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1 \
+    && "$PY" -c 'import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)'; then
+    nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
+    nvidia-smi >> "$OUT/gpu.txt" 2>&1
+    DEVICE=cuda
+    say "GPU: $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
+    SIZES="1,2,4,32,80"; RUNS=200; WARMUP=20; BUDGET=8; POOL=104
+else
+    echo "no CUDA device: CPU fallback (short run)" > "$OUT/gpu.txt"
+    DEVICE=cpu
+    say "no CUDA device, CPU fallback"
+    SIZES="${BENCH_FALLBACK_SIZES:-1,2}"; RUNS=3; WARMUP=1; BUDGET=5; POOL="${BENCH_FALLBACK_POOL:-4}"
+fi
+
+SOURCE="${BENCH_SOURCE:-synthetic}"
+COMMON=(--device "$DEVICE" --scenes "$SIZES" --preset paper --source "$SOURCE"
+        --work "$OUT/data" --pool "$POOL")
+
+say "fp32: all graph variants"
+timeout 300 "$PY" -m sparmodel.bench "${COMMON[@]}" --out "$OUT/fp32" \
+    --runs "$RUNS" --warmup "$WARMUP" --budget "$BUDGET" --dtype fp32 >> "$LOG" 2>&1
+RC_FP32=$?
+say "fp32 exit $RC_FP32"
+
+say "bf16: ours only (decoder in fp32)"
+timeout 120 "$PY" -m sparmodel.bench "${COMMON[@]}" --out "$OUT/bf16" \
+    --runs "$RUNS" --warmup "$WARMUP" --budget "$BUDGET" --dtype bf16 --variants sparse \
+    --no-flops >> "$LOG" 2>&1
+RC_BF16=$?
+say "bf16 exit $RC_BF16"
+
+say "profile of the largest batch"
+timeout 90 "$PY" - "$OUT" "$DEVICE" "${SIZES##*,}" > "$OUT/profile_largest.txt" 2>&1 <<'PYEOF'
+import sys
+from pathlib import Path
+
+from scenegraph.cache import open_cache
+from scenegraph.collate import collate
+
+from sparmodel.batch import GraphBatch
+from sparmodel.bench.models import ModelSpec, build_model
+from sparmodel.bench.profile import module_times, op_table
+
+out, device, n = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+import json
+
+res = json.loads((out / "fp32" / "bench.json").read_text())
+cache = open_cache(res["scenes"]["cache_dir"])
+ids = res["scenes"]["selected_ids"][:n]
+g = collate([cache.by_id(i) for i in ids])
+model, _ = build_model(ModelSpec(preset="paper"), device)
+batch = GraphBatch.from_graph(g, device)
+print(f"{n} scenes: agents {batch.num_agents}, lanes {batch.num_lanes}, "
+      + ", ".join(f"{k} {e.num_edges}" for k, e in batch.edges.items()))
+for name, ms in module_times(model, batch, runs=10, depth=1).items():
+    print(f"{ms:10.3f} ms  {name}")
+print(op_table(model, batch, runs=5))
+PYEOF
+say "profile exit $?"
+
+{
+    echo "device: $DEVICE"
+    cat "$OUT/gpu.txt" | head -2
+    for d in fp32 bf16; do
+        if [[ -f "$OUT/$d/bench.md" ]]; then
+            echo; echo "## $d"; cat "$OUT/$d/bench.md"
+        fi
+    done
+} > "$OUT/summary.md"
+say "done in $(( $(date +%s) - START )) s: $OUT/summary.md"
+[[ $RC_FP32 -eq 0 ]]
