@@ -244,8 +244,11 @@ def main() -> None:
                     f"With `--workers {args.synth_shards}` over the {args.synth_shards} synthetic shards "
                     f"(one run; includes starting the worker processes, which import numpy/pyarrow): "
                     f"{p['wall_best']:.1f} scenes/s wall, {p['cpu_best']:.1f} scenes per CPU-second "  # type: ignore[index]
-                    "summed over all processes. Wall-clock scaling cannot be shown on a 2-core machine "
-                    "that other jobs keep busy.",
+                    "summed over all processes (below the single-process rate because the start-up of "
+                    "the spawned workers and of the progress-queue manager is amortized over only "
+                    f"{args.synth_scenes} scenes per shard). Wall-clock scaling cannot be shown on a "
+                    f"2-core machine that other jobs keep busy (load average {os.getloadavg()[0]:.1f} "
+                    "at the end of this run).",
                 ]
             lines += [
                 "",

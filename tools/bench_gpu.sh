@@ -4,8 +4,8 @@
 #   tools/bench_gpu.sh OUT_DIR
 #
 # Writes into OUT_DIR: gpu.txt (nvidia-smi card name, memory, driver), env.txt, fp32/ and
-# bf16/ (bench.json, bench.md, bench.png), profile_80.txt (module times and op table of the
-# 80-scene forward), log.txt. Scenes come from the real pipeline (synthetic shards -> Parquet
+# bf16/ (bench.json, bench.md, bench.png), profile_largest.txt (module times and op table of the
+# largest forward), log.txt. Scenes come from the real pipeline (synthetic shards -> Parquet
 # -> graph cache) under OUT_DIR/data, or from $BENCH_SOURCE (a graph cache) when set.
 # Uses the repository's .venv (or $PYTHON). Without a CUDA device it falls back to a short CPU
 # run so the script itself can be checked anywhere (the result then says device cpu).
@@ -45,11 +45,13 @@ if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1 \
     DEVICE=cuda
     say "GPU: $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
     SIZES="1,2,4,32,80"; RUNS=200; WARMUP=20; BUDGET=8; POOL=104
+    VARIANTS="sparse,distance,equal_reach,dense"; BF16_MEM=(--memory)
 else
     echo "no CUDA device: CPU fallback (short run)" > "$OUT/gpu.txt"
     DEVICE=cpu
     say "no CUDA device, CPU fallback"
-    SIZES="${BENCH_FALLBACK_SIZES:-1,2}"; RUNS=3; WARMUP=1; BUDGET=5; POOL="${BENCH_FALLBACK_POOL:-4}"
+    SIZES="${BENCH_FALLBACK_SIZES:-1,2}"; RUNS=3; WARMUP=1; BUDGET=5; POOL="${BENCH_FALLBACK_POOL:-2}"
+    VARIANTS="sparse,dense"; BF16_MEM=(--no-memory)
 fi
 
 SOURCE="${BENCH_SOURCE:-synthetic}"
@@ -58,19 +60,20 @@ COMMON=(--device "$DEVICE" --scenes "$SIZES" --preset paper --source "$SOURCE"
 
 say "fp32: all graph variants"
 timeout 300 "$PY" -m sparmodel.bench "${COMMON[@]}" --out "$OUT/fp32" \
-    --runs "$RUNS" --warmup "$WARMUP" --budget "$BUDGET" --dtype fp32 >> "$LOG" 2>&1
+    --runs "$RUNS" --warmup "$WARMUP" --budget "$BUDGET" --dtype fp32 --variants "$VARIANTS" \
+    >> "$LOG" 2>&1
 RC_FP32=$?
 say "fp32 exit $RC_FP32"
 
 say "bf16: ours only (decoder in fp32)"
 timeout 120 "$PY" -m sparmodel.bench "${COMMON[@]}" --out "$OUT/bf16" \
     --runs "$RUNS" --warmup "$WARMUP" --budget "$BUDGET" --dtype bf16 --variants sparse \
-    --no-flops >> "$LOG" 2>&1
+    --no-flops "${BF16_MEM[@]}" >> "$LOG" 2>&1
 RC_BF16=$?
 say "bf16 exit $RC_BF16"
 
 say "profile of the largest batch"
-timeout 90 "$PY" - "$OUT" "$DEVICE" "${SIZES##*,}" > "$OUT/profile_largest.txt" 2>&1 <<'PYEOF'
+[[ -f "$OUT/fp32/bench.json" ]] && timeout 90 "$PY" - "$OUT" "$DEVICE" "${SIZES##*,}" > "$OUT/profile_largest.txt" 2>&1 <<'PYEOF'
 import sys
 from pathlib import Path
 
@@ -96,7 +99,7 @@ for name, ms in module_times(model, batch, runs=10, depth=1).items():
     print(f"{ms:10.3f} ms  {name}")
 print(op_table(model, batch, runs=5))
 PYEOF
-say "profile exit $?"
+say "profile exit $? (see profile_largest.txt)"
 
 {
     echo "device: $DEVICE"

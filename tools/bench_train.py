@@ -109,11 +109,12 @@ def bench_preset(
     for b in batches[:warmup]:
         train_step(model, b, opt, 5.0, dtype)
     sync()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for b in batches[warmup:]:
         train_step(model, b, opt, 5.0, dtype)
     sync()
     step_s = (time.perf_counter() - t0) / steps
+    cpu_step_s = (time.process_time() - c0) / steps
     rate = batch_scenes / step_s
     hours = EPOCHS * TRAIN_SCENES / rate / 3600
     return {
@@ -122,6 +123,12 @@ def bench_preset(
         "batch_scenes": batch_scenes,
         "step_s": round(step_s, 4),
         "scenes_per_s": round(rate, 2),
+        # CPU seconds of this process: on a shared machine the stable number (1 thread)
+        "cpu_step_s": round(cpu_step_s, 4),
+        "scenes_per_cpu_s": round(batch_scenes / cpu_step_s, 2),
+        "hours_64_epochs_487k_per_cpu_s": round(
+            EPOCHS * TRAIN_SCENES * cpu_step_s / batch_scenes / 3600, 1
+        ),
         "collate_s_per_batch": round(collate_s, 4),
         "hours_64_epochs_487k": round(hours, 1),
     }

@@ -196,3 +196,46 @@ def test_parquet_input(source, tmp_path: Path) -> None:  # type: ignore[no-untyp
     # one Parquet file of the dataset names its shard
     one = build_cache(pq_dir / "tracks" / "b.tfrecord.parquet", tmp_path / "one", CFG)
     assert open_cache(one).scenario_ids == ("random-3", "random-4")
+
+
+def test_cli_cut_lanes_and_optional_commands(source, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import sys
+    import types
+
+    from scenegraph import cli
+    from typer.testing import CliRunner
+
+    src, _ = source
+    res = CliRunner().invoke(
+        cli.app,
+        [
+            "build",
+            str(src / "a.tfrecord"),
+            "--out",
+            str(tmp_path),
+            "--preset",
+            "ablation",
+            "--max-lane-length",
+            "5",
+            "--no-progress",
+        ],  # fmt: skip
+    )
+    assert res.exit_code == 0, res.output
+    cfg = GraphConfig(radius=10.0, strategy="OFF", max_lane_length=5.0)
+    cache = open_cache(tmp_path, cfg)
+    assert len(cache) == 3 and float(cache[0].lanes.length.max()) <= 5.0 + 1e-5
+    # a missing optional module is skipped; an import error inside one is not hidden
+    assert cli._register_optional("scenegraph.no_such_module") is False
+    registered = []
+    ok = types.ModuleType("sg_optional_ok")
+    ok.__dict__["register"] = registered.append
+    sys.modules["sg_optional_ok"] = ok
+    (tmp_path / "sg_optional_broken.py").write_text("import sg_not_a_dependency_xyz\n")
+    sys.path.insert(0, str(tmp_path))
+    try:
+        assert cli._register_optional("sg_optional_ok") is True and registered == [cli.app]
+        with pytest.raises(ModuleNotFoundError, match="sg_not_a_dependency_xyz"):
+            cli._register_optional("sg_optional_broken")
+    finally:
+        del sys.modules["sg_optional_ok"]
+        sys.path.remove(str(tmp_path))

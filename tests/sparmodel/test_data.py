@@ -52,3 +52,13 @@ def test_loader_collates_block_diagonal(small_graphs):
     assert b.agent_scene.unique().tolist() == [0, 1, 2]
     with pytest.raises(IndexError, match="out of range"):
         ds[10]
+
+
+def test_sampler_uneven_ranks_cover_each_scene_once():
+    parts = [
+        SceneBatchSampler(41, batch_scenes=4, shuffle=False, num_replicas=2, rank=r, even=False)
+        for r in (0, 1)
+    ]
+    b0, b1 = list(parts[0]), list(parts[1])
+    assert (len(b0), len(b1)) == (6, 5)  # 11 batches, no padding
+    assert sorted(i for b in b0 + b1 for i in b) == list(range(41))

@@ -374,3 +374,47 @@ def test_signals_enums_and_ints_edge_cases() -> None:
     for p in (base + ld(7, odd), f64(1, 0.0) + ld(2, vint(1, 1) + vint(2, 9) + ld(3, b""))):
         assert_scenarios_equal(decode_scenario(p), decode_scenario_generic(p))
     assert decode_scenario(base + ld(7, odd)).signal_states.state.tolist() == [0, 1]
+
+
+def test_lane_fields_negative_and_large_values() -> None:
+    seg = BoundarySegment(-1, 2**31 - 1, -(2**40), 8)
+    nb = LaneNeighbor(-(2**50), -2, 3, -(2**31), 5, (seg, BoundarySegment(0, 0, 0, 0)))
+    lane = MapFeature(
+        id=-7,
+        kind=MapFeatureKind.LANE,
+        points=np.zeros((2, 3)),
+        lane_type=3,
+        speed_limit_mph=-0.0,
+        interpolating=True,
+        entry_lanes=(-1, 2**62, 0),
+        exit_lanes=(),
+        left_neighbors=(nb,),
+        right_neighbors=(nb, nb),
+        left_boundaries=(seg,),
+        right_boundaries=(),
+    )
+    bare = MapFeature(id=8, kind=MapFeatureKind.LANE, points=np.zeros((0, 3)))
+    scn = Scenario(
+        scenario_id="x",
+        timestamps_seconds=np.zeros(0),
+        current_time_index=0,
+        sdc_track_index=0,
+        tracks=Tracks(
+            object_id=np.zeros(0, np.int64),
+            object_type=np.zeros(0, np.int8),
+            **{n: np.zeros((0, 0)) for n in codec.STATE_FIELDS if n != "valid"},
+            valid=np.zeros((0, 0), bool),
+        ),
+        map_features=(lane, bare, lane),
+        signal_states=SignalStates.empty(),
+        num_dynamic_map_states=0,
+    )
+    payload = scenario_to_proto(scn).SerializeToString()
+    codec._fast_decode(payload)  # no fallback
+    fast = decode_scenario(payload)
+    assert_scenarios_equal(fast, decode_scenario_generic(payload))
+    assert fast.map_features[0].left_neighbors == (nb,)
+    assert fast.map_features[0].left_boundaries == (seg,) and fast.map_features[0].interpolating
+    assert fast.map_features[2].entry_lanes == (-1, 2**62, 0)
+    assert fast.map_features[2].right_neighbors == (nb, nb)
+    assert fast.map_features[1].left_neighbors == () and fast.map_features[1].speed_limit_mph == 0.0

@@ -320,3 +320,49 @@ def test_batches_are_aligned_row_groups(tmp_path: Path, sample_payload: bytes) -
             pq.ParquetFile(tmp_path / "out" / t / "b.tfrecord.parquet").metadata.num_row_groups == 3
         )
     assert [s.scenario_id for s in read_scenarios(tmp_path / "out")] == ["637f20cafde22ff8"] * 5
+
+
+def test_test_split_and_validation_like_records_convert(
+    tmp_path: Path, sample_payload: bytes
+) -> None:
+    """An 11-step scenario (test split: no futures) and one with lidar/camera fields
+    (training/validation records carry them; we drop them) convert side by side."""
+    from dataclasses import replace
+
+    from womd_io.codec import STATE_FIELDS
+    from womd_io.scenario import SignalStates, Tracks
+
+    full = decode_scenario(sample_payload)
+    t = 11
+    tr = full.tracks
+    ss = full.signal_states
+    keep = ss.step < t
+    short = replace(
+        full,
+        scenario_id="test-split-like",
+        timestamps_seconds=full.timestamps_seconds[:t],
+        tracks=Tracks(
+            object_id=tr.object_id,
+            object_type=tr.object_type,
+            **{n: getattr(tr, n)[:, :t] for n in STATE_FIELDS},
+            present=None if tr.present is None else tr.present[:, :t],
+        ),
+        signal_states=SignalStates(
+            ss.step[keep], ss.lane_id[keep], ss.state[keep], ss.stop_point[keep]
+        ),
+        num_dynamic_map_states=t,
+    )
+    lidar = b"\x62\x05\x0a\x03abc" + sample_payload + b"\x6a\x02\x08\x01"  # fields 12 and 13
+    src = make_shard(
+        tmp_path / "mixed.tfrecord", [scenario_to_proto(short).SerializeToString(), lidar]
+    )
+    rep = convert([src], tmp_path / "out", progress=False)
+    assert rep.exit_code == 0
+    sc = table(tmp_path / "out", "scenarios")
+    assert sc["num_steps"].to_list() == [11, 91]
+    tracks = table(tmp_path / "out", "tracks")
+    assert tracks.filter(pl.col("scenario_id") == "test-split-like").height == 83 * 11
+    assert tracks.filter(pl.col("scenario_id") == "637f20cafde22ff8")["step"].max() == 90
+    back = list(read_scenarios(tmp_path / "out"))
+    assert_scenarios_equal(back[0], short)
+    assert scenario_to_proto(back[1]) == scenario_pb2.Scenario.FromString(sample_payload)

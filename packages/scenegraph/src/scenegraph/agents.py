@@ -13,7 +13,8 @@ Per history step ``t`` (``AGENT_HISTORY_FEATURES``):
 * ``valid``: 1.0 when step ``t`` is valid, else 0.0 (the displacement is defined where both
   ``valid[t]`` and ``valid[t - 1]`` are 1).
 
-Static: length, width, height at ``t0``. Future: ``R(-theta0)(p_t - p0)`` for the
+Static: length, width, height at ``t0`` (a non-finite size becomes 0; sizes are not
+positions, so they do not make the scene unusable). Future: ``R(-theta0)(p_t - p0)`` for the
 ``future_steps`` steps after the current one with their validity (all invalid when the scenario
 has no future, e.g. the WOMD test split). Flags: ``visible`` (valid at the current step),
 ``to_predict`` (listed in ``tracks_to_predict``), ``is_sdc``.

@@ -34,6 +34,7 @@ I64 = npt.NDArray[np.int64]
 
 def _binarize(m: sp.csr_array) -> sp.csr_array:
     m = sp.csr_array(m)
+    m.eliminate_zeros()  # explicit zeros must not become ones
     m.data = np.ones_like(m.data, dtype=np.int32)
     return m
 

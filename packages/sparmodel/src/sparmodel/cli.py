@@ -3,6 +3,7 @@ further commands are registered by :mod:`sparmodel.eval_commands` when it is ins
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -98,6 +99,8 @@ def train(
     except (FileNotFoundError, ValueError, CacheError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from exc
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
     if result.metrics:
         typer.echo(f"last epoch: {result.metrics[-1]}")
     typer.echo(f"checkpoint: {result.last_checkpoint}")

@@ -107,6 +107,8 @@ class SceneBatchSampler(Sampler[list[int]]):
     """Batches of scene indices; see the module docstring.
 
     ``sizes`` ``[N]`` nodes per scene (needed only with ``max_nodes``), or an ``int`` count.
+    ``even=False`` skips the padding/dropping that gives every rank the same number of batches
+    (evaluation: every scene exactly once over all ranks).
     """
 
     def __init__(
@@ -119,6 +121,7 @@ class SceneBatchSampler(Sampler[list[int]]):
         num_replicas: int = 1,
         rank: int = 0,
         drop_last: bool = False,
+        even: bool = True,
     ) -> None:
         if isinstance(sizes, (int, np.integer)):
             self.sizes = np.ones(int(sizes), dtype=np.int64)
@@ -132,7 +135,7 @@ class SceneBatchSampler(Sampler[list[int]]):
             raise ValueError(f"rank {rank} not in [0, {num_replicas})")
         self.batch_scenes, self.max_nodes = batch_scenes, max_nodes
         self.shuffle, self.seed, self.drop_last = shuffle, seed, drop_last
-        self.num_replicas, self.rank = num_replicas, rank
+        self.num_replicas, self.rank, self.even = num_replicas, rank, even
         self.epoch = 0
         self.start_batch = 0
 
@@ -176,7 +179,7 @@ class SceneBatchSampler(Sampler[list[int]]):
         """This rank's batches of this epoch (all ranks get the same count)."""
         batches = self.global_batches()
         w = self.num_replicas
-        if w > 1 and batches:
+        if w > 1 and batches and self.even:
             if self.drop_last:
                 batches = batches[: len(batches) // w * w]
             else:

@@ -252,11 +252,13 @@ def evaluate_loss(
 # -- the loop -------------------------------------------------------------------------------
 
 
-def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device]:
+def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device, bool]:
+    """(rank, world size, device, whether this call created the process group)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if device_pref == "auto":
         device_pref = "cuda" if torch.cuda.is_available() else "cpu"
-    if world > 1 and not dist.is_initialized():
+    created = world > 1 and not dist.is_initialized()
+    if created:
         backend = "nccl" if device_pref == "cuda" else "gloo"
         dist.init_process_group(backend=backend)
     rank = dist.get_rank() if dist.is_initialized() else 0
@@ -267,7 +269,7 @@ def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device]:
         device = torch.device("cuda", local)
     else:
         device = torch.device(device_pref)
-    return rank, world, device
+    return rank, world, device, created
 
 
 def _write_metrics(path: Path, record: dict[str, Any]) -> None:
@@ -335,7 +337,7 @@ def train(
     checkpoint path. Raises :class:`NonFiniteLossError` on a NaN/inf loss (the last good
     checkpoint stays in ``cfg.out``). ``train_set`` / ``val_set`` replace the datasets opened
     from ``cfg.cache`` / ``cfg.val_cache`` (in-memory graphs in tests and benchmarks)."""
-    rank, world, device = _setup_distributed(cfg.device)
+    rank, world, device, created_group = _setup_distributed(cfg.device)
     out = Path(cfg.out)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -414,6 +416,7 @@ def train(
             cfg.batch_scenes,
             shuffle=False,
             num_replicas=world,
+            even=False,
             rank=rank,
         )
         val_loader = make_loader(val_set, val_sampler, cfg.workers, device.type == "cuda")
@@ -492,6 +495,8 @@ def train(
         progress.close()
         if writer is not None:
             writer.close()
+        if created_group and dist.is_initialized():
+            dist.destroy_process_group()
     return TrainResult(model=model, config=model_cfg, metrics=metrics, last_checkpoint=saved_path)
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "FULL_PRESENCE",
     "SHORT_INVALID_PRESENCE",
     "default_presence",
+    "tracks_presence",
     "scenario_from_proto",
     "scenario_to_proto",
     "decode_scenario",
@@ -134,7 +135,8 @@ def default_presence(valid: np.ndarray, *fields: np.ndarray) -> np.ndarray:
     return out
 
 
-def _tracks_presence(tr: Tracks) -> np.ndarray:
+def tracks_presence(tr: Tracks) -> np.ndarray:
+    """``tr.present``, or the canonical WOMD presence when it is None (``[N, T]`` uint16)."""
     if tr.present is not None:
         return tr.present
     return default_presence(tr.valid, *(getattr(tr, n) for n in STATE_FIELDS if n != "valid"))
@@ -362,7 +364,7 @@ def scenario_to_proto(scn: Scenario) -> scenario_pb2.Scenario:
     msg.current_time_index = scn.current_time_index
     msg.sdc_track_index = scn.sdc_track_index
     tr = scn.tracks
-    present = _tracks_presence(tr)
+    present = tracks_presence(tr)
     cols = {name: getattr(tr, name).tolist() for name in STATE_FIELDS}
     pres = present.tolist()
     bits = [(name, 1 << num) for name, num in STATE_FIELDS.items()]

@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from womd_io.codec import tracks_presence
 from womd_io.columns import MapColumns, NeighborColumns, offsets_of
 from womd_io.scenario import (
     BoundarySegment,
@@ -299,8 +300,6 @@ def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
         difficulty=cat(diff) if diff else np.zeros(0, np.int8),
         object_of_interest=cat(ooi) if ooi else np.zeros(0, bool),
     )
-    from womd_io.codec import _tracks_presence  # local: codec imports nothing from here
-
     for name in _STATE_COLS:
         typ = TRACKS_SCHEMA.field(name).type
         parts = [getattr(s.tracks, name).reshape(-1) for s in scenarios]
@@ -309,7 +308,7 @@ def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
             if parts
             else np.zeros(0, typ.to_pandas_dtype())
         )
-    parts = [_tracks_presence(s.tracks).reshape(-1) for s in scenarios]
+    parts = [tracks_presence(s.tracks).reshape(-1) for s in scenarios]
     cols["present"] = cat(parts).astype(np.uint16) if parts else np.zeros(0, np.uint16)
     arrays = [
         c if isinstance(c, pa.Array) else pa.array(c, TRACKS_SCHEMA.field(k).type)

@@ -38,6 +38,7 @@ class SynthConfig:
     current_time_index: int = 10
     dt: float = 0.1
     burn_in_steps: int = 30  # simulated before the first recorded step so queues form
+    sim_substeps: int = 2  # recorded steps per simulation step (0.2 s simulation steps)
 
     # --- road network: a grid of roads, intersections at the crossings ---
     grid_rows: IntRange = (1, 3)  # horizontal roads
@@ -51,7 +52,8 @@ class SynthConfig:
     arterial_speed_mph: tuple[float, ...] = (30.0, 35.0, 40.0, 45.0)
     local_speed_mph: tuple[float, ...] = (20.0, 25.0, 30.0)
     lane_width: Range = (3.3, 3.8)
-    piece_length: Range = (14.0, 40.0)  # lanes are cut into pieces of about this length [m]
+    lanes_per_scene: Range = (125.0, 291.0)  # target lane count per scene (gives a mean of ~218)
+    piece_length: Range = (8.0, 80.0)  # allowed lengths of the pieces lanes are cut into [m]
     stop_sign_probability: float = 0.8  # local x local crossing: all-way stop, else signal
     warp_amplitude: Range = (0.0, 6.0)  # smooth bend of the whole map [m]
     warp_wavelength: Range = (250.0, 600.0)
@@ -66,7 +68,7 @@ class SynthConfig:
     all_red_time: float = 1.0
 
     # --- vehicles (IDM, Treiber et al. 2000) ---
-    vehicle_density: Range = (36.0, 62.0)  # vehicles per km of lane at the start
+    vehicle_density: Range = (42.0, 72.0)  # vehicles per km of lane at the start
     local_density_factor: float = 0.6  # local roads carry less traffic than arterials
     arrival_rate: Range = (0.03, 0.08)  # new vehicles per second per map-entry lane
     truck_fraction: float = 0.06
@@ -79,7 +81,7 @@ class SynthConfig:
     speed_dip_factor: Range = (0.45, 0.8)  # desired speed during a slow-down, times normal
     speed_dip_duration: Range = (1.5, 3.5)  # [s]
     lane_change_rate: float = 0.04  # discretionary lane-change attempts per vehicle per second
-    parked_per_km: Range = (15.0, 45.0)  # parked vehicles per km of local kerb
+    parked_per_km: Range = (18.0, 50.0)  # parked vehicles per km of local kerb
 
     # --- vulnerable road users ---
     pedestrians: IntRange = (6, 28)  # per scene
@@ -110,6 +112,8 @@ class SynthConfig:
             )
         if self.dt <= 0:
             raise ValueError(f"SynthConfig.dt must be > 0, got {self.dt}")
+        if self.sim_substeps < 1:
+            raise ValueError(f"SynthConfig.sim_substeps must be >= 1, got {self.sim_substeps}")
         if self.burn_in_steps < 0:
             raise ValueError(f"SynthConfig.burn_in_steps must be >= 0, got {self.burn_in_steps}")
         for name in ("grid_rows", "grid_cols", "arterial_lanes", "local_lanes"):
@@ -118,6 +122,7 @@ class SynthConfig:
             _check_range(name, getattr(self, name), low=0)
         for name in (
             "block_length", "stub_length", "lane_width", "piece_length", "warp_amplitude",
+            "lanes_per_scene",
             "warp_wavelength", "green_time", "left_arrow_time", "vehicle_density",
             "arrival_rate", "desired_speed_factor", "max_accel", "comfort_decel",
             "time_headway", "min_gap", "parked_per_km", "speed_dip_factor", "speed_dip_duration", "pedestrian_speed", "cyclist_speed",
@@ -160,8 +165,8 @@ class SynthConfig:
     def preset(name: str) -> SynthConfig:
         """A named configuration: ``womd`` (the default, WOMD-sized scenes) or ``small``.
 
-        ``small`` has the same dynamics on a smaller map with fewer agents (one or two
-        intersections, about 60 lanes, about 25 tracks): it is meant for fast tests.
+        ``small`` has the same dynamics on a smaller map with fewer agents (one road
+        crossed by two or three, about 100 lanes, about 50 tracks): it is meant for tests.
         """
         try:
             return _PRESETS[name]
@@ -187,15 +192,14 @@ _PRESETS: dict[str, SynthConfig] = {
     "womd": SynthConfig(),
     "small": SynthConfig(
         grid_rows=(1, 1),
-        grid_cols=(1, 2),
-        block_length=(85.0, 110.0),
+        grid_cols=(2, 3),
+        block_length=(80.0, 120.0),
         stub_length=(45.0, 70.0),
         stub_drop_probability=0.0,
-        min_lanes=20,
-        max_lanes=140,
-        pedestrians=(3, 10),
-        cyclists=(0, 2),
-        sensor_range=(60.0, 80.0),
-        burn_in_steps=30,
+        lanes_per_scene=(70.0, 130.0),
+        min_lanes=40,
+        max_lanes=200,
+        pedestrians=(4, 16),
+        cyclists=(0, 3),
     ),
 }

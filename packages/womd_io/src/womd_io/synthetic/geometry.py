@@ -38,8 +38,12 @@ def resample(xy: F64, spacing: float, extra: F64 | None = None) -> tuple[F64, F6
     return out, ex
 
 
-def line(p0: F64, p1: F64, step: float = 1.0) -> F64:
-    """``[P, 2]`` points from ``p0`` to ``p1`` about ``step`` apart (both ends included)."""
+def line(p0: F64, p1: F64, step: float = 4.0) -> F64:
+    """``[P, 2]`` points from ``p0`` to ``p1`` about ``step`` apart (both ends included).
+
+    The default 4 m is fine enough for the map warp (wavelength >= 250 m, amplitude <= 6 m):
+    the warped curve leaves the chords by less than 2 cm before resampling.
+    """
     n = max(2, int(np.ceil(np.hypot(p1[0] - p0[0], p1[1] - p0[1]) / step)) + 1)
     w = (np.arange(n) / (n - 1))[:, None]
     return p0[None, :] * (1.0 - w) + p1[None, :] * w

@@ -2,7 +2,8 @@
 
 The map is built in a local metric frame (the global offset and rotation are applied when
 the scenario is assembled). Every road carries 1-3 lanes per direction (right-hand traffic).
-Lanes between two intersections are cut into pieces of ``piece_length`` metres at staggered
+Lanes between two intersections are cut into pieces (their length is chosen per scene so that
+the lane count meets a target drawn from ``lanes_per_scene``) at staggered
 stations, so that consecutive pieces are exit/entry lanes of each other and pieces of adjacent
 lanes are left/right neighbours with partial index ranges, as in WOMD maps. At every crossing,
 connector lanes join each approach lane to the lanes it may continue on: straight (lane k to
@@ -23,7 +24,7 @@ import numpy.typing as npt
 
 from ..scenario import BoundarySegment, LaneNeighbor, LaneType, RoadEdgeType, RoadLineType
 from .config import SynthConfig
-from .geometry import arc, line, segment_headings, turn_curve
+from .geometry import arc, line, turn_curve
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -286,7 +287,7 @@ class _Builder:
         self._joins: list[tuple[int, int, int]] = []  # (connector, incoming, outgoing)
 
     # -- helpers -------------------------------------------------------------------------
-    def _add_line(self, pts: F64, code: int, is_edge: bool) -> int:
+    def _add_line(self, pts: F64, code: int, is_edge: bool) -> int:  # noqa: D401
         self._line_pts.append(pts)
         self.lines.append(LinePlan(_EMPTY, code, is_edge))
         return len(self.lines) - 1
@@ -321,22 +322,77 @@ class _Builder:
                 self.intersections.append(
                     IntersectionPlan(np.array([xs[c], ys[r]]), control, legs)
                 )
-        # road segments
+        # road segments: each road's nodes along its axis (stub ends and intersections)
+        road_nodes = []
         for r, hr in enumerate(hroads):
             nodes = [(xs[0] - hr.stub_lo, -1)] if hr.stub_lo > 0 else []
             nodes += [(xs[c], int(inter_index[r, c])) for c in range(cols)]
             if hr.stub_hi > 0:
                 nodes.append((xs[-1] + hr.stub_hi, -1))
-            self._road_segments(hr, nodes, [vroads[c].half for c in range(cols)])
+            road_nodes.append((hr, nodes, [vroads[c].half for c in range(cols)]))
         for c, vr in enumerate(vroads):
             nodes = [(ys[0] - vr.stub_lo, -1)] if vr.stub_lo > 0 else []
             nodes += [(ys[r], int(inter_index[r, c])) for r in range(rows)]
             if vr.stub_hi > 0:
                 nodes.append((ys[-1] + vr.stub_hi, -1))
-            self._road_segments(vr, nodes, [hroads[r].half for r in range(rows)])
+            road_nodes.append((vr, nodes, [hroads[r].half for r in range(rows)]))
+        self.piece_len = self._plan_piece_length(road_nodes, hroads, vroads)
+        for rd, nodes, crossing in road_nodes:
+            self._road_segments(rd, nodes, crossing)
         for i, it in enumerate(self.intersections):
             r, c = divmod(i, cols)
             self._intersection(i, it, hroads[r], vroads[c])
+
+    def _plan_piece_length(self, road_nodes, hroads: list[_Road], vroads: list[_Road]) -> float:  # type: ignore[no-untyped-def]
+        """Piece length that brings the lane count closest to a target drawn from
+        ``cfg.lanes_per_scene`` (clipped to ``cfg.piece_length``).
+
+        Connectors are fixed by the layout; every lane line of length ``L`` becomes
+        ``max(1, round(L / piece))`` pieces, so the count falls as ``piece`` grows (bisection).
+        """
+        cfg = self.cfg
+        cols = len(vroads)
+        connectors = 0
+        for i, it in enumerate(self.intersections):
+            r, c = divmod(i, cols)
+            n_leg = [vroads[c].lanes, hroads[r].lanes] * 2
+            for leg in range(4):
+                if not it.legs[leg]:
+                    continue
+                connectors += n_leg[leg] if it.legs[(leg + 2) % 4] else 0
+                connectors += int(it.legs[(leg + 1) % 4]) + int(it.legs[(leg + 3) % 4])
+        seg_len, seg_lines = [], []
+        for rd, nodes, crossing in road_nodes:
+            inter_pos = 0
+            stops = []
+            for _, it in nodes:
+                if it < 0:
+                    stops.append(0.0)
+                else:
+                    stops.append(self._leg_box(crossing[inter_pos])[1])
+                    inter_pos += 1
+            for a in range(len(nodes) - 1):
+                seg_len.append(nodes[a + 1][0] - stops[a + 1] - nodes[a][0] - stops[a])
+                seg_lines.append(2 * rd.lanes)
+        length = np.array(seg_len)
+        lines = np.array(seg_lines)
+        target = self.rng.uniform(*cfg.lanes_per_scene) - connectors
+
+        def count(piece: float) -> float:
+            return float((lines * np.maximum(1, np.round(length / piece))).sum())
+
+        lo, hi = cfg.piece_length
+        if count(lo) <= target:
+            return lo
+        if count(hi) >= target:
+            return hi
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            if count(mid) > target:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
 
     def _leg_box(self, cross_half: float) -> tuple[float, float]:
         """(distance from the centre to the box edge, to the stop line) along a leg."""
@@ -401,7 +457,7 @@ class _Builder:
                 # the right edge of this direction is on side -direction relative to nrm
                 right_edge = edges[-1 if direction > 0 else +1]
                 pieces_by_k: list[list[int]] = []
-                npieces = max(1, int(round(seg_len / rng.uniform(*cfg.piece_length))))
+                npieces = max(1, int(round(seg_len / self.piece_len)))
                 for k in range(n):
                     self.line_ids += 1
                     line_id = self.line_ids
@@ -450,27 +506,33 @@ class _Builder:
         return int(np.argmax(E_LEG @ u))
 
     def _neighbours(self, left: list[int], right: list[int], sep: int) -> None:
-        """Mark overlapping pieces of two adjacent lane lines as neighbours."""
-        for a in left:
-            la = self.lanes[a]
-            for b in right:
-                lb = self.lanes[b]
-                lo = max(la.station[0], lb.station[0])
-                hi = min(la.station[-1], lb.station[-1])
-                if hi - lo < 1.0:
-                    continue
-                ia = np.flatnonzero((la.station >= lo - 1e-6) & (la.station <= hi + 1e-6))
-                ib = np.flatnonzero((lb.station >= lo - 1e-6) & (lb.station <= hi + 1e-6))
-                if ia.size < 2 or ib.size < 2:
-                    continue
-                sa0, sa1, sb0, sb1 = int(ia[0]), int(ia[-1]), int(ib[0]), int(ib[-1])
-                code = int(RoadLineType.BROKEN_SINGLE_WHITE)
-                la.right_neighbors.append(
-                    LaneNeighbor(b, sa0, sa1, sb0, sb1, (BoundarySegment(sa0, sa1, self._lid(sep), code),))
-                )  # fmt: skip
-                lb.left_neighbors.append(
-                    LaneNeighbor(a, sb0, sb1, sa0, sa1, (BoundarySegment(sb0, sb1, self._lid(sep), code),))
-                )  # fmt: skip
+        """Mark overlapping pieces of two adjacent lane lines as neighbours.
+
+        Stations (positions along the lane line) rise along every piece, so the index ranges
+        of an overlap ``[lo, hi]`` come from ``searchsorted``.
+        """
+        a0 = np.array([self.lanes[a].station[0] for a in left])
+        a1 = np.array([self.lanes[a].station[-1] for a in left])
+        b0 = np.array([self.lanes[b].station[0] for b in right])
+        b1 = np.array([self.lanes[b].station[-1] for b in right])
+        lo = np.maximum(a0[:, None], b0[None, :])
+        hi = np.minimum(a1[:, None], b1[None, :])
+        code = int(RoadLineType.BROKEN_SINGLE_WHITE)
+        for i, j in zip(*np.nonzero(hi - lo >= 1.0), strict=True):
+            la, lb = self.lanes[left[i]], self.lanes[right[j]]
+            l_, h_ = lo[i, j] - 1e-6, hi[i, j] + 1e-6
+            sa0 = int(np.searchsorted(la.station, l_, "left"))
+            sa1 = int(np.searchsorted(la.station, h_, "right")) - 1
+            sb0 = int(np.searchsorted(lb.station, l_, "left"))
+            sb1 = int(np.searchsorted(lb.station, h_, "right")) - 1
+            if sa1 - sa0 < 1 or sb1 - sb0 < 1:
+                continue
+            la.right_neighbors.append(
+                LaneNeighbor(right[j], sa0, sa1, sb0, sb1, (BoundarySegment(sa0, sa1, self._lid(sep), code),))
+            )  # fmt: skip
+            lb.left_neighbors.append(
+                LaneNeighbor(left[i], sb0, sb1, sa0, sa1, (BoundarySegment(sb0, sb1, self._lid(sep), code),))
+            )  # fmt: skip
 
     def _intersection(self, idx: int, it: IntersectionPlan, hr: _Road, vr: _Road) -> None:
         rng = self.rng
@@ -708,7 +770,10 @@ def _lane_table(lanes: list[LanePlan], rng: np.random.Generator) -> LaneTable:
     offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
     xy = np.concatenate([ln.xy for ln in lanes])
     seg = np.hypot(np.diff(xy[:, 0]), np.diff(xy[:, 1]))
-    heading = np.concatenate([segment_headings(ln.xy) for ln in lanes])
+    heading = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
+    heading = np.concatenate([heading, [0.0]])
+    last = offset + count - 1
+    heading[last] = heading[last - 1]  # the last point of a lane repeats its last segment
     # uniform spacing per lane (resampled) -> length / (count - 1)
     seg_lane = np.repeat(np.arange(nl), count)[:-1]
     inner = np.ones(seg.shape[0], dtype=bool)

@@ -67,6 +67,13 @@ def select_tracks_to_predict(
         & (moved >= need)
     )
     cand[sdc] = False
+    if not cand.any():
+        # WOMD always asks for at least one track: fall back to agents valid now and at the end
+        cand = valid[:, current] & valid[:, last]
+        cand[sdc] = False
+    if not cand.any():
+        cand = valid[:, current] & valid[:, current + 1 :].any(axis=1)
+        cand[sdc] = False
     idx = np.flatnonzero(cand)
     if idx.size == 0:
         return np.zeros(0, np.int32), np.zeros(0, np.int8)

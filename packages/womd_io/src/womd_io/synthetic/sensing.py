@@ -57,22 +57,26 @@ def validity(
         near = np.argpartition(dist_occ, k - 1, axis=1)[:, :k]  # [T, k]
         r_o = np.take_along_axis(dist_occ, near, axis=1)  # [T, k]
         rad_o = radius[near]
-        ang = np.arctan2(rel[..., 1], rel[..., 0])  # [T, N]
-        ang_o = np.take_along_axis(ang, near, axis=1)
-        half_o = np.arcsin(np.clip(rad_o / np.maximum(r_o, 1e-3), 0.0, 1.0))  # [T, k]
-        half_a = np.arcsin(np.clip(radius[None, :] / np.maximum(rng_dist, 1e-3), 0.0, 1.0))
-        dphi = np.abs((ang[:, :, None] - ang_o[:, None, :] + np.pi) % (2 * np.pi) - np.pi)
-        behind = rng_dist[:, :, None] > (r_o + rad_o)[:, None, :] + radius[None, :, None] + 0.5
-        h_o = height[near][:, None, :]
-        ratio = rng_dist[:, :, None] / np.maximum(r_o, 1e-3)[:, None, :]
+        # only states in range can be hidden: work on those (t, agent) pairs
+        tt, aa = np.nonzero(visible)
+        r_a = rng_dist[tt, aa]  # [M]
+        ang_a = np.arctan2(rel[tt, aa, 1], rel[tt, aa, 0])
+        no = near[tt]  # [M, k]
+        ro = r_o[tt]
+        rado = rad_o[tt]
+        ang_o = np.arctan2(rel[tt[:, None], no, 1], rel[tt[:, None], no, 0])
+        half_o = np.arcsin(np.minimum(rado / np.maximum(ro, 1e-3), 1.0))  # [M, k]
+        rad_a = radius[aa]
+        half_a = np.arcsin(np.minimum(rad_a / np.maximum(r_a, 1e-3), 1.0))  # [M]
+        dphi = np.abs((ang_a[:, None] - ang_o + np.pi) % (2 * np.pi) - np.pi)
+        behind = r_a[:, None] > ro + rado + rad_a[:, None] + 0.5  # False for inf (no occluder)
+        h_o = height[no]
         h_block = np.where(
-            h_o >= SENSOR_HEIGHT, np.inf, SENSOR_HEIGHT - (SENSOR_HEIGHT - h_o) * ratio
+            h_o >= SENSOR_HEIGHT, np.inf, SENSOR_HEIGHT - (SENSOR_HEIGHT - h_o) * r_a[:, None] / ro
         )
-        tall = h_block > 0.6 * height[None, :, None]
-        hidden = behind & tall & (dphi + half_a[:, :, None] < half_o[:, None, :])
-        hidden &= np.isfinite(r_o)[:, None, :]
-        hidden &= near[:, None, :] != np.arange(n)[None, :, None]
-        visible &= ~hidden.any(axis=2)
+        tall = h_block > 0.6 * height[aa][:, None]
+        hidden = behind & tall & (dphi + half_a[:, None] < half_o) & (no != aa[:, None])
+        visible[tt[hidden.any(axis=1)], aa[hidden.any(axis=1)]] = False
     valid = visible.T.copy()  # [N, T]
     # random missed detections
     drop = rng.random(n) < cfg.dropout_probability

@@ -23,6 +23,10 @@ the Nagel-Schreckenberg model (Nagel and Schreckenberg, J. Phys. I France 2, 222
 continuous form; the free-road term is bounded below by ``-b`` so that such a dip, or a lower
 limit, is met by comfortable braking rather than by the raw IDM term.
 
+The simulation advances in steps of ``sim_substeps`` recorded steps (0.2 s by default) with
+a constant acceleration per step; the recorded 10 Hz states inside a step follow exactly from
+it (the IDM is routinely integrated with steps of this size; drivers react with delay anyway).
+
 Lane changes are discretionary, a simplified MOBIL rule (Kesting, Treiber and Helbing,
 "General lane-changing model MOBIL for car-following models", Transp. Res. Rec. 1999, 2007):
 a random few candidates per step switch to a neighbouring lane when the IDM acceleration
@@ -183,6 +187,8 @@ def simulate_traffic(
     pad = nl  # padding lane index (also reached through index -1)
     steps = cfg.total_steps
     dt = cfg.dt
+    sub = cfg.sim_substeps  # recorded steps per simulation step
+    dts = sub * dt  # simulation step: constant acceleration over it, states recorded inside
     routes = _Routes(net, rng)
 
     # ---- the agent pool: initial agents, then scheduled arrivals at boundary lanes ----------
@@ -246,6 +252,7 @@ def simulate_traffic(
     piece_order = np.argsort(piece_key)
     piece_key, road_piece = piece_key[piece_order], road_piece[piece_order]
     width_pad = np.concatenate([tab.width, [3.5]])
+    has_nb = np.concatenate([(tab.left_line >= 0) | (tab.right_line >= 0), [False]])
     cyc_off = np.maximum(0.5 * width_pad - 0.9, 0.0)
 
     # ---- state ---------------------------------------------------------------------------
@@ -310,7 +317,11 @@ def simulate_traffic(
     agents = np.arange(n)
     lane_ids = np.arange(nl + 1) * KEY
 
-    for t in range(steps):
+    n_sim = -(-steps // sub)
+    dip_draw = rng.random((n_sim, n)) < cfg.speed_dip_rate * dts
+    lc_draw = rng.random((n_sim, n)) < cfg.lane_change_rate * dts
+    for u in range(n_sim):
+        t = u * sub  # recorded step at the start of this simulation step
         now = t * dt
         # ---- arrivals: activate pending agents whose lane start is clear --------------------
         due = pending & (spawn_time <= now)
@@ -361,7 +372,7 @@ def simulate_traffic(
         d_line = cache.cum[:, 1:] - s[:, None]  # [N, K-1] distance to the start of route lanes
         v_allow = np.sqrt(cache.lim[:, 1:] ** 2 + 2.0 * b_comf[:, None] * np.maximum(d_line, 0.0))
         v0 = np.minimum(cache.lim[:, 0], v_allow.min(axis=1))
-        start = (rng.random(n) < cfg.speed_dip_rate * dt) & (dip_until < now) & ~is_cyc
+        start = dip_draw[u] & (dip_until < now) & ~is_cyc
         if start.any():
             k = int(start.sum())
             dip_until[start] = now + rng.uniform(*cfg.speed_dip_duration, k)
@@ -405,21 +416,28 @@ def simulate_traffic(
                         released[i] = c
                         busy = np.append(busy, c)
 
-        # ---- record this step ---------------------------------------------------------------
-        out_lane[t] = lane
-        out_s[t] = s
-        out_v[t] = v
-        out_a[t] = acc
-        out_leader[t] = lead
-        out_gap[t] = gap
+        # ---- record the states of this step (constant acceleration inside it) ---------------
+        for j in range(sub):
+            tj = t + j
+            if tj >= steps:
+                break
+            if j == 0:
+                out_lane[tj], out_s[tj], out_v[tj] = lane, s, v
+            else:
+                tau = j * dt
+                vj = v + acc * tau
+                sj = np.where(vj < 0, s + v * v / (2.0 * np.maximum(-acc, 1e-6)), s + v * tau + 0.5 * acc * tau * tau)  # fmt: skip
+                over_j = sj >= lane_len[lane]
+                nxt_lane = np.where(route[:, 1] >= 0, route[:, 1], pad)
+                out_lane[tj] = np.where(over_j, nxt_lane, lane)
+                out_s[tj] = np.where(over_j, sj - lane_len_r[lane], sj)
+                out_v[tj] = np.maximum(vj, 0.0)
+            out_a[tj], out_leader[tj], out_gap[tj] = acc, lead, gap
 
         # ---- discretionary lane changes (few candidates per step) -------------------------
-        lc_cand = np.flatnonzero(
-            (rng.random(n) < cfg.lane_change_rate * dt) & active & ~is_cyc & (lc_left <= 0)
-            & (v > 2.0)
-        )  # fmt: skip
+        lc_cand = np.flatnonzero(lc_draw[u] & active & ~is_cyc & (lc_left <= 0) & (v > 2.0))
         if lc_cand.size:
-            lc_cand = lc_cand[~tab.is_connector[lane[lc_cand]]]
+            lc_cand = lc_cand[has_nb[lane[lc_cand]]]
         if lc_cand.size:
             sel = _lane_changes(
                 lc_cand, acc, lane, s, v, tab, skey, s_lane, s_s, s_idx, piece_key, road_piece,
@@ -427,17 +445,19 @@ def simulate_traffic(
                 ghost_off, rng,
             )  # fmt: skip
             if sel.size:
-                events.extend((int(i), t, float(lc_total[i]), float(lc_d0[i])) for i in sel)
+                # on the new lane from the next simulation step on
+                t_ev = t + sub - 1
+                events.extend((int(i), t_ev, float(lc_total[i]), float(lc_d0[i])) for i in sel)
                 route[sel] = routes.walk(lane[sel])
                 refresh(sel)
                 n_lc += int(sel.size)
 
         # ---- integrate (ballistic), advance along the route ------------------------------
-        vn = np.maximum(v + acc * dt, 0.0)
-        ds = np.where((vn == 0.0) & (acc < 0), v * v / (2.0 * np.maximum(-acc, 1e-6)), 0.5 * (v + vn) * dt)
+        vn = np.maximum(v + acc * dts, 0.0)
+        ds = np.where((vn == 0.0) & (acc < 0), v * v / (2.0 * np.maximum(-acc, 1e-6)), 0.5 * (v + vn) * dts)  # fmt: skip
         s = s + np.where(active, ds, 0.0)
         v = vn
-        lc_left = np.maximum(lc_left - dt, 0.0)
+        lc_left = np.maximum(lc_left - dts, 0.0)
         ghost_lane = np.where(lc_left > 0.5 * lc_total, ghost_lane, -1)
         over = np.flatnonzero(s >= lane_len[lane])
         while over.size:
