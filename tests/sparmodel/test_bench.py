@@ -13,13 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
-
 from sparmodel.bench.graphs import VARIANTS, edge_counts, graph_summary
 from sparmodel.bench.models import ModelSpec
 from sparmodel.bench.report import markdown_table, write_all
 from sparmodel.bench.runner import BenchOptions, run_bench
 from sparmodel.bench.scenes import SceneSource
+from typer.testing import CliRunner
 
 TOP_KEYS = {
     "schema", "created_utc", "command", "options", "machine", "model", "scenes", "radii",
@@ -32,8 +31,14 @@ def bench_result(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, Path]:
     out = tmp_path_factory.mktemp("bench")
     opts = BenchOptions(
         out_dir=str(out),
-        source=SceneSource(kind="synthetic", work_dir=str(out / "data"), num_scenes=3,
-                           num_shards=2, seed=7, synth_preset="small"),  # fmt: skip
+        source=SceneSource(
+            kind="synthetic",
+            work_dir=str(out / "data"),
+            num_scenes=3,
+            num_shards=2,
+            seed=7,
+            synth_preset="small",
+        ),  # fmt: skip
         model=ModelSpec(preset="tiny"),
         sizes=(1, 2),
         runs=2,
@@ -67,9 +72,7 @@ def test_result_keys_and_rows(bench_result: tuple[dict, Path]) -> None:
                 assert cell["edges"][rel] == row["variants"]["sparse"]["edges"][rel]
             e = cell["edges"]
             assert e["model_total"] == e["A2L"] + e["L2A"] + e["A2A"]
-            assert cell["edges_per_agent"]["L2A"] == pytest.approx(
-                e["L2A"] / row["visible_agents"]
-            )
+            assert cell["edges_per_agent"]["L2A"] == pytest.approx(e["L2A"] / row["visible_agents"])
 
 
 def test_ratios_are_consistent(bench_result: tuple[dict, Path]) -> None:
@@ -102,9 +105,7 @@ def test_batches_grow_and_scaling(bench_result: tuple[dict, Path]) -> None:
     e1 = r1["variants"]["sparse"]["edges"]["model_total"]
     e2 = r2["variants"]["sparse"]["edges"]["model_total"]
     assert sc["edge_ratio"] == pytest.approx(e2 / e1)
-    assert sc["exponent"] == pytest.approx(
-        np.log(sc["latency_ratio"]) / np.log(sc["edge_ratio"])
-    )
+    assert sc["exponent"] == pytest.approx(np.log(sc["latency_ratio"]) / np.log(sc["edge_ratio"]))
     assert "one_scene_ms" in result["targets"]
     assert result["radii"]["equal_reach_a2a_m"] > 0
 
@@ -157,7 +158,6 @@ def test_edge_counts_of_summary() -> None:
 
 def test_cli_help_and_bad_sizes() -> None:
     import typer
-
     from sparmodel.bench.cli import register
 
     app = typer.Typer()

@@ -10,7 +10,6 @@ import pytest
 import torch
 from graph_factory import random_graph
 from scenegraph.collate import collate
-
 from sparmodel.batch import GraphBatch
 from sparmodel.bench.graphio import load_graph, save_graph
 from sparmodel.bench.graphs import Radii, build_variants, equal_reach_radii

@@ -8,12 +8,17 @@ Relations (``SceneGraph.relations[name]``), for an edge ``j -> i`` row ``i`` is 
 ============ ====== ====== ===========================================================
 name         source target meaning
 ============ ====== ====== ===========================================================
-``L2L_F``    lane   lane   lane -> each of its exit lanes (kind: successor)
-``L2L_O``    lane   lane   exit, entry, left and right neighbours, labelled by kind
+``L2L_F``    lane   lane   row ``l`` receives from each exit lane of ``l`` (kind: successor)
+``L2L_O``    lane   lane   row ``l`` receives from its exit, entry, left and right lanes, by kind
 ``A2L``      agent  lane   agent within ``radius`` of any original point of the lane
 ``L2A``      lane   agent  lane in reach of one of the agent's aligned lanes (visible agents)
 ``A2A``      agent  agent  j's aligned lane in reach of one of i's (visible, no self loops)
 ============ ====== ====== ===========================================================
+
+The lane-lane rows are the lanes whose reach is being expanded, so that ``reach = I + A_1 +
+A_1 A_2 + ...`` (``A_k`` the relation of hop ``k``) can be read row by row: row ``l`` of ``L2L_F``
+lists the lanes one forward hop from ``l``. As messages, they flow from an exit lane back to
+the lane it continues (DESIGN.md leaves the direction open; this is the one we store).
 """
 
 from __future__ import annotations

@@ -53,8 +53,11 @@ def bench_command(
     variants: str = typer.Option(
         "sparse,distance,equal_reach,dense", "--variants", help="graphs to compare"
     ),
+    min_runs: int = typer.Option(3, "--min-runs", min=1, help="timed runs per cell at least"),
     work: Path | None = typer.Option(None, "--work", help="synthetic artifacts (default OUT/data)"),
-    pool: int = typer.Option(104, "--pool", min=1, help="synthetic scenes generated (>= largest)"),
+    pool: int = typer.Option(
+        160, "--pool", min=1, help="synthetic scenes generated; the batches pick from them"
+    ),
     seed: int = typer.Option(20240611, "--seed", help="synthetic scene seed"),
     synth_preset: str = typer.Option("womd", "--synth-preset", help="SynthConfig preset"),
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: default)"),
@@ -84,6 +87,7 @@ def bench_command(
         runs=runs,
         warmup=warmup,
         budget_s=budget if budget > 0 else None,
+        min_runs=min_runs,
         dtype=dtype,
         variants=tuple(v.strip() for v in variants.split(",") if v.strip()),
         memory=memory,

@@ -33,8 +33,8 @@ def save_graph(g: SceneGraph, path: str | Path) -> Path:
     for f in fields(LaneNodes):
         arrays[f"lanes/{f.name}"] = getattr(g.lanes, f.name)
     for name, rel in g.relations.items():
-        for f in _REL_FIELDS:
-            arrays[f"rel/{name}/{f}"] = getattr(rel, f)
+        for rf in _REL_FIELDS:
+            arrays[f"rel/{name}/{rf}"] = getattr(rel, rf)
         arrays[f"rel/{name}/meta"] = np.asarray([rel.src, rel.dst], dtype=np.str_)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)

@@ -67,7 +67,7 @@ class BenchOptions:
     runs: int = 50
     warmup: int = 5
     budget_s: float | None = 20.0
-    min_runs: int = 5
+    min_runs: int = 3
     dtype: str = "fp32"
     variants: tuple[str, ...] = VARIANTS
     memory: bool = True
@@ -404,11 +404,10 @@ def _targets(
     cpu = device.type == "cpu"
     one_ms, big = (30.0, (3000.0, 3.0)) if cpu else (5.0, (54.0, 2.9))
 
-    def lat(n: int, v: str = "sparse") -> float | None:
-        r = by_n.get(n)
-        return r["variants"][v]["latency"]["median_ms"] if r and v in r["variants"] else None
+    def lat(n: int) -> float:
+        return float(by_n[n]["variants"]["sparse"]["latency"]["median_ms"])
 
-    if lat(1) is not None:
+    if 1 in by_n:
         out["one_scene_ms"] = {"limit": one_ms, "value": lat(1), "met": lat(1) <= one_ms}
     if 80 in by_n:
         r = by_n[80]

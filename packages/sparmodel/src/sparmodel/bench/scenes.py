@@ -36,7 +36,7 @@ PAPER_LANES_80 = 17463
 #: accepted relative deviation of the 80-scene batch from the paper's counts (issue 6)
 SIZE_TOLERANCE = 0.10
 #: scenes generated beyond the largest batch, so the selection has room to match the paper
-DEFAULT_SPARE = 24
+DEFAULT_SPARE = 80
 SOURCE_RECORD = "bench_source.json"
 
 Log = Callable[[str], None]
