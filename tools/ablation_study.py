@@ -123,10 +123,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs/results_ablation.json"))
     ap.add_argument("--markdown", action="store_true", help="print the result tables")
     ap.add_argument("--only-markdown", action="store_true", help="print tables, train nothing")
+    ap.add_argument(
+        "--merge",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="with --only-markdown: more result files (e.g. of parallel jobs)",
+    )
     args = ap.parse_args(argv)
 
     data = _load(args.out)
     if args.only_markdown:
+        for extra in args.merge:
+            more = _load(extra)
+            data["runs"].update(more["runs"])
+            data["edges"].update(more["edges"])
+            data["cv"] = data["cv"] or more["cv"]
+            data["setup"] = data["setup"] or more["setup"]
         print(markdown(data))
         return 0
 
@@ -245,9 +258,11 @@ def markdown(data: dict[str, Any]) -> str:
     cv = data.get("cv")
     lines: list[str] = []
     hz = ("3s", "5s", "8s")
-    head = "| predictor | seeds | " + " | ".join(
-        f"minADE@{h} | minFDE@{h} | MR@{h}" for h in hz
-    ) + " |"
+    head = (
+        "| predictor | seeds | "
+        + " | ".join(f"minADE@{h} | minFDE@{h} | MR@{h}" for h in hz)
+        + " |"
+    )
     lines += ["### Variants (radius 30 m, OFF), mean ± sample std over seeds", "", head,
               "|" + "---|" * (2 + 3 * len(hz))]  # fmt: skip
     if cv is not None:

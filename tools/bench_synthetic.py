@@ -76,7 +76,9 @@ def main() -> None:
     print(f"| wall time per scene | {1000 * wall / args.scenes:.1f} ms |")
     print(f"| CPU time per scene | {1000 * cpu / args.scenes:.1f} ms |")
     print(f"| scenes per second (wall, one process) | {args.scenes / wall:.1f} |")
-    print(f"| scenario_to_proto + serialize per scene | {1000 * enc:.1f} ms ({nbytes / 1e6:.2f} MB) |")
+    print(
+        f"| scenario_to_proto + serialize per scene | {1000 * enc:.1f} ms ({nbytes / 1e6:.2f} MB) |"
+    )
     print()
     print("| per scene | mean | min | p10 | median | p90 | max | total |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")

@@ -27,12 +27,21 @@ TRAIN_SCENES = 487_000  # WOMD v1 training scenarios (paper Sec. IV.A: "over 487
 EPOCHS = 64
 
 
-def make_graphs(num_scenes: int, seed: int):
+def make_graphs(num_scenes: int, seed: int, real: str | None = None):
+    """``num_scenes`` graphs: synthetic scenes, or the real WOMD scenario(s) of ``real``
+    repeated (a fixed input, unaffected by changes to the generator)."""
     from scenegraph.build import build_scene_graph
     from scenegraph.config import GraphConfig
+
+    cfg = GraphConfig.preset("paper")
+    if real is not None:
+        from womd_io import read_tfrecord_scenarios
+
+        base = [build_scene_graph(s, cfg) for s in read_tfrecord_scenarios(real)]
+        return [base[i % len(base)] for i in range(num_scenes)]
     from womd_io.synthetic import SynthConfig, generate_scenario
 
-    cfg, syn = GraphConfig.preset("paper"), SynthConfig.preset("womd")
+    syn = SynthConfig.preset("womd")
     return [
         build_scene_graph(generate_scenario(seed, syn, index=i), cfg) for i in range(num_scenes)
     ]
@@ -142,6 +151,14 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--scenes", type=int, default=16, help="distinct synthetic scenes")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--real",
+        nargs="?",
+        const=os.environ.get("SPARSCENE_DATA", "../shared/data")
+        + "/womd/motion_data_one_scenario.tfrecord",
+        default=None,
+        help="use the real WOMD sample scenario (repeated) instead of synthetic scenes",
+    )
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     ap.add_argument("--no-amp", action="store_true")
@@ -151,7 +168,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     t0 = time.perf_counter()
-    graphs = make_graphs(args.scenes, args.seed)
+    graphs = make_graphs(args.scenes, args.seed, args.real)
     build_s = time.perf_counter() - t0
     result = {
         "device": torch.cuda.get_device_name(device)
@@ -162,6 +179,7 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "load_avg_1m_before": round(os.getloadavg()[0], 2),
         "amp_bf16": device.type == "cuda" and not args.no_amp,
+        "input": args.real or "synthetic womd preset",
         "scenes": scene_stats(graphs),
         "cache": cache_read_time(args.scenes, args.seed, args.batch_scenes),
         "synth_and_build_s": round(build_s, 2),

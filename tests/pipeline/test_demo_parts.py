@@ -36,9 +36,7 @@ def test_cli_rejects_bad_values(tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--scenes", "1"], env=env)
     assert res.exit_code != 0 and "--scenes" in res.output
     missing = tmp_path / "nope.tfrecord"
-    res = CliRunner().invoke(
-        app, ["demo", "--out", str(tmp_path), "--womd", str(missing)], env=env
-    )
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--womd", str(missing)], env=env)
     assert res.exit_code != 0 and "no such file or folder" in res.output
     assert not (tmp_path / "synthetic").exists()  # refused before any work
 
@@ -98,3 +96,18 @@ def test_find_womd_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     g = tmp_path / "shared" / "data" / "womd" / "motion_data_one_scenario.tfrecord"
     g.write_bytes(b"")
     assert find_womd_sample(repo_root=repo) == g
+
+
+def test_shards_with_progress_equal_womd_io_shards(tmp_path: Path) -> None:
+    from sparmodel.demo import write_shards_with_progress
+    from womd_io.synthetic import SynthConfig, write_synthetic_shards
+
+    cfg = SynthConfig.preset("small")
+    ref = write_synthetic_shards(tmp_path / "ref", 3, 2, seed=5, config=cfg)
+    calls: list[int] = []
+    ours = write_shards_with_progress(tmp_path / "ours", 3, 2, 5, cfg, lambda: calls.append(1))
+    assert [p.name for p in ours] == [p.name for p in ref]
+    assert [p.read_bytes() for p in ours] == [p.read_bytes() for p in ref]
+    assert len(calls) == 3
+    with pytest.raises(ValueError, match="num_shards >= 1"):
+        write_shards_with_progress(tmp_path / "bad", 3, 0, 5, cfg)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-
 from sparmodel.attention import GatedGraphAttention
 
 
@@ -55,3 +54,14 @@ def test_empty_relation():
         torch.zeros(0, 8),
     )
     torch.testing.assert_close(out, xd, rtol=0, atol=0)
+
+
+def test_edge_encoder_fast_path_equals_concatenation():
+    from sparmodel.config import ModelConfig
+    from sparmodel.encoders import EdgeEncoder
+
+    torch.manual_seed(0)
+    enc = EdgeEncoder(ModelConfig.preset("tiny"))
+    attr = torch.randn(50, 4) * torch.tensor([30.0, 30.0, 1.0, 1.0])
+    kind = torch.randint(0, 5, (50,))
+    torch.testing.assert_close(enc(attr, 1, kind), enc.forward_concat(attr, 1, kind))

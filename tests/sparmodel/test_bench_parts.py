@@ -22,7 +22,7 @@ from sparmodel.bench.models import (
     save_model_file,
 )
 from sparmodel.bench.runner import _bf16_check
-from sparmodel.bench.scenes import make_batches, scene_counts, select_scenes
+from sparmodel.bench.scenes import make_batches, order_typical, scene_counts, select_scenes
 from sparmodel.bench.timing import LatencyStats, time_interleaved
 
 
@@ -96,6 +96,14 @@ def test_select_scenes_matches_targets() -> None:
     assert misfit(pick) < misfit(list(range(10)))
     assert misfit(pick) <= 0.05
     assert select_scenes(graphs[:4], 10) == [0, 1, 2, 3]
+
+
+def test_order_typical_puts_average_scenes_first() -> None:
+    sizes = [(5, 80), (40, 100), (20, 90), (41, 101)]
+    graphs = [random_graph(i, num_agents=a, num_lanes=ln) for i, (a, ln) in enumerate(sizes)]
+    order = order_typical(graphs, [0, 1, 2, 3], agents_per_scene=40, lanes_per_scene=100)
+    assert order == [1, 3, 2, 0]
+    assert sorted(order_typical(graphs, [2, 0])) == [0, 2]
 
 
 def test_make_batches_are_prefixes() -> None:

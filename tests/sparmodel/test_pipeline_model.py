@@ -79,6 +79,32 @@ def test_train_cli_on_a_synthetic_cache_and_resume(tmp_path):
     assert all(np.isfinite(r["train_loss"]) and r["val_agents"] > 0 for r in records)
     model, cfg = load_model(run / "last.pt")
     assert cfg == ModelConfig.preset("tiny") and isinstance(model, SparSceneModel)
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    assert json.loads(ckpt["graph_config"]) == sg_config.GraphConfig.preset("paper").to_dict()
+    # a validation cache built with another graph config is refused
+    other = build_cache(
+        shards[0].parent, tmp_path / "graphs2", sg_config.GraphConfig.preset("ablation")
+    )
+    bad = runner.invoke(
+        app,
+        [
+            "train",
+            "--cache",
+            str(cache),
+            "--val-cache",
+            str(other),
+            "--out",
+            str(tmp_path / "r2"),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1",
+            "--workers",
+            "0",
+            "--no-progress",
+        ],
+    )
+    assert bad.exit_code == 1 and "different graph configs" in bad.output
 
 
 def test_cli_help_has_examples_and_errors_are_clear(tmp_path):

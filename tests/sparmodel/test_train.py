@@ -95,3 +95,24 @@ def test_checkpoint_roundtrip_weights_only(tmp_path):
         load_model(tmp_path / "junk.pt")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_model(tmp_path / "missing.pt")
+
+
+def test_cosine_schedule_endpoints_and_lr_in_metrics(tmp_path, small_graphs):
+    from sparmodel.train import cosine_factor
+
+    assert cosine_factor(0, 100, 3e-4, 1e-6) == pytest.approx(1.0)
+    assert cosine_factor(50, 100, 3e-4, 1e-6) == pytest.approx(0.5 * (1 + 1e-6 / 3e-4))
+    assert cosine_factor(100, 100, 3e-4, 1e-6) * 3e-4 == pytest.approx(1e-6)
+    assert cosine_factor(150, 100, 3e-4, 1e-6) == cosine_factor(100, 100, 3e-4, 1e-6)
+    res = train(_cfg(tmp_path, lr=3e-4, epochs=2), SceneDataset(small_graphs))
+    assert res.metrics[-1]["lr"] == pytest.approx(1e-6)
+
+
+def test_bf16_autocast_step_runs():
+    """The AMP code path (bf16 autocast, used on CUDA) also runs on CPU."""
+    batch = collate_scenes([random_graph(i) for i in range(2)])
+    torch.manual_seed(0)
+    model = SparSceneModel(ModelConfig.preset("tiny", mode_scores=True))
+    opt = make_optimizer(model)
+    stats = [train_step(model, batch, opt, 5.0, torch.bfloat16) for _ in range(2)]
+    assert all(np.isfinite(s.loss) and s.num_supervised > 0 for s in stats)

@@ -4,7 +4,7 @@ behaviour (lane following, signals, stop signs, pedestrians) and the proto round
 from __future__ import annotations
 
 import dataclasses
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -23,12 +23,12 @@ WOMD = SynthConfig.preset("womd")
 SMALL = SynthConfig.preset("small")
 
 
-@lru_cache(maxsize=None)
+@cache
 def womd_scene(index: int) -> SyntheticScene:
     return generate_scene(2024, WOMD, index=index)
 
 
-@lru_cache(maxsize=None)
+@cache
 def small_scene(index: int) -> SyntheticScene:
     return generate_scene(7, SMALL, index=index)
 
@@ -137,7 +137,9 @@ def test_scene_sizes_match_womd() -> None:
     assert 150 <= lanes <= 280
     kinds = {f.kind for f in womd_scene(0).scenario.map_features}
     assert {MapFeatureKind.LANE, MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE} <= kinds
-    all_kinds = set().union(*({f.kind for f in womd_scene(i).scenario.map_features} for i in range(6)))
+    all_kinds = set().union(
+        *({f.kind for f in womd_scene(i).scenario.map_features} for i in range(6))
+    )
     assert {MapFeatureKind.CROSSWALK, MapFeatureKind.STOP_SIGN} <= all_kinds
 
 
@@ -187,7 +189,10 @@ def test_lane_topology(index: int) -> None:
     for lane in lanes.values():
         for nb in lane.left_neighbors:
             i = (nb.self_start_index + nb.self_end_index) // 2
-            t = lane.points[min(i + 1, lane.points.shape[0] - 1), :2] - lane.points[max(i - 1, 0), :2]
+            t = (
+                lane.points[min(i + 1, lane.points.shape[0] - 1), :2]
+                - lane.points[max(i - 1, 0), :2]
+            )
             j = (nb.neighbor_start_index + nb.neighbor_end_index) // 2
             r = lanes[nb.feature_id].points[j, :2] - lane.points[i, :2]
             assert t[0] * r[1] - t[1] * r[0] > 0
@@ -312,26 +317,33 @@ def test_vehicles_stop_at_red_lights() -> None:
 
 
 def test_all_way_stops_and_lane_changes() -> None:
-    stopped_before = entered = 0
-    lane_changes = 0
-    scenes = [womd_scene(i) for i in range(6)] + [small_scene(i) for i in range(10)]
-    for sc in scenes:
-        s, tt = sc.scenario, sc.truth
-        lane_changes += tt.lane_changes
-        controlled = np.array(
-            [c for f in s.features_of(MapFeatureKind.STOP_SIGN) for c in f.controlled_lanes]
-        )
-        if controlled.size == 0:
-            continue
-        on = np.isin(tt.lane, controlled)  # [N, T]
-        enter = on[:, 1:] & ~on[:, :-1] & (tt.lane[:, :-1] >= 0)
-        for a, t in zip(*np.nonzero(enter), strict=True):
-            t = t + 1
-            if t >= 40:  # the approach is recorded
+    from womd_io.synthetic.road_network import build_road_network
+    from womd_io.synthetic.scene import _rng
+    from womd_io.synthetic.signals import build_signal_plan
+    from womd_io.synthetic.traffic import simulate_traffic
+    from womd_io.synthetic.vulnerable_users import conflict_occupancy, simulate_pedestrians
+
+    # a town of local roads only: every intersection is an all-way stop
+    cfg = dataclasses.replace(SMALL, arterial_probability=0.0, stop_sign_probability=1.0)
+    stopped_before = entered = lane_changes = 0
+    for i in range(4):
+        rng = _rng(11, i)
+        net = build_road_network(rng, cfg)
+        sig = build_signal_plan(net, rng, cfg)
+        assert sig.lanes.size == 0 and not sig.red.any()
+        peds = simulate_pedestrians(net, sig, rng, cfg)
+        tr = simulate_traffic(net, sig, conflict_occupancy(net, peds), rng, cfg)
+        controlled = np.array(sorted({c for sg in net.stop_signs for c in sg.lanes}))
+        assert controlled.size > 0
+        on = np.isin(tr.lane, controlled)  # [T, N]
+        enter = on[1:] & ~on[:-1] & (tr.lane[:-1] >= 0)
+        for t, a in zip(*np.nonzero(enter), strict=True):
+            if t + 1 >= 40:
                 entered += 1
-                stopped_before += bool(tt.speed[a, t - 40 : t].min() < 0.3)
-    assert entered >= 5
+                stopped_before += bool(tr.speed[t + 1 - 40 : t + 1, a].min() < 0.3)
+    assert entered >= 10
     assert stopped_before == entered  # every vehicle stopped before entering an all-way stop
+    lane_changes = sum(womd_scene(i).truth.lane_changes for i in range(6))
     assert lane_changes > 10
 
 
@@ -400,7 +412,10 @@ def test_proto_round_trip() -> None:
         for a, b in zip(s.map_features, back.map_features, strict=True):
             assert (a.id, a.kind, a.entry_lanes, a.exit_lanes) == (b.id, b.kind, b.entry_lanes, b.exit_lanes)  # fmt: skip
             assert (a.left_neighbors, a.right_neighbors) == (b.left_neighbors, b.right_neighbors)
-            assert (a.left_boundaries, a.right_boundaries) == (b.left_boundaries, b.right_boundaries)
+            assert (a.left_boundaries, a.right_boundaries) == (
+                b.left_boundaries,
+                b.right_boundaries,
+            )
             assert (a.controlled_lanes, a.line_type, a.speed_limit_mph) == (b.controlled_lanes, b.line_type, b.speed_limit_mph)  # fmt: skip
         assert np.array_equal(back.tracks_to_predict_difficulty, s.tracks_to_predict_difficulty)
         assert np.array_equal(back.objects_of_interest, s.objects_of_interest)

@@ -5,7 +5,8 @@ Layout of the saved dict (``format`` = :data:`CHECKPOINT_FORMAT`):
 ``model`` state dict; ``config`` the :class:`ModelConfig` as a JSON string; ``optimizer`` /
 ``scheduler`` state dicts or ``None``; ``epoch`` (epochs completed), ``global_step``;
 ``sampler`` (``SceneBatchSampler.state_dict()``); ``rng`` (python, numpy, torch, cuda states as
-tensors/tuples); ``train_config`` (JSON string); ``git_revision``; ``metrics`` (JSON string).
+tensors/tuples); ``train_config`` (JSON string); ``git_revision``; ``metrics`` (JSON string);
+``graph_config`` (JSON string of the training cache's ``scenegraph`` GraphConfig, or ``None``).
 Writes go to a temporary name in the same directory, then ``os.replace``.
 """
 
@@ -120,6 +121,7 @@ def save_checkpoint(
     train_config: dict[str, Any] | None = None,
     metrics: dict[str, Any] | None = None,
     include_rng: bool = True,
+    graph_config: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint atomically; returns its path."""
     path = Path(path)
@@ -138,6 +140,9 @@ def save_checkpoint(
         else None,
         "git_revision": git_revision(),
         "metrics": json.dumps(metrics, sort_keys=True) if metrics is not None else None,
+        "graph_config": json.dumps(graph_config, sort_keys=True)
+        if graph_config is not None
+        else None,
     }
     _atomic_save(obj, path)
     return path

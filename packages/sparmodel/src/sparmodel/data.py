@@ -62,6 +62,14 @@ class SceneDataset(Dataset[SceneGraph]):
     def __len__(self) -> int:
         return self._length
 
+    @property
+    def graph_config(self) -> dict[str, Any] | None:
+        """The ``scenegraph.config.GraphConfig`` of the cache as a dict (``None`` in memory)."""
+        if self._graphs is not None:
+            return None
+        cfg = getattr(self._open(), "config", None)
+        return cfg.to_dict() if cfg is not None else None
+
     def __getitem__(self, index: int) -> SceneGraph:
         if not 0 <= index < self._length:
             raise IndexError(f"scene index {index} out of range [0, {self._length})")

@@ -115,8 +115,8 @@ class DemoConfig:
     """
 
     out: Path = Path("demo_out")
-    minutes: float = 4.0
-    scenes: int = 300
+    minutes: float = 3.0
+    scenes: int = 250
     heldout_fraction: float = 0.2
     min_heldout: int = 8
     seed: int = 0
@@ -134,6 +134,7 @@ class DemoConfig:
     pictures: int = 4
     workers: int = 1
     max_steps: int | None = None
+    threads: int | None = None
 
     def __post_init__(self) -> None:
         if not self.minutes > 0:
@@ -178,7 +179,23 @@ class DemoConfig:
             lr=self.lr,
             seed=self.seed,
             max_steps=self.max_steps,
+            threads=self.threads if self.threads is not None else auto_threads(),
         )
+
+
+def auto_threads() -> int:
+    """torch CPU threads for training: all cores on an idle machine, 1 when others are busy.
+
+    Measured on the 2-core development machine while other jobs kept its load average near 6:
+    one thread ran a step of 8 WOMD-sized scenes in about 0.45 s, two threads in 2 to 29 s
+    (intra-op threads spin-wait for a preempted sibling), so a loaded machine gets one.
+    """
+    cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = 0.0
+    return 1 if load >= 0.5 or cores == 1 else cores
 
 
 def find_womd_sample(explicit: Path | None = None, repo_root: Path | None = None) -> Path | None:
@@ -420,6 +437,44 @@ class _Stages:
 HELDOUT_SEED_OFFSET = 1_000_003
 
 
+def write_shards_with_progress(
+    out_dir: Path,
+    num_scenes: int,
+    num_shards: int,
+    seed: int,
+    config: Any,
+    on_scene: Callable[[], None] | None = None,
+) -> list[Path]:
+    """Exactly :func:`womd_io.synthetic.write_synthetic_shards` (same shard names, same scenes
+    ``generate_scenario(seed, config, index=i)``, same bytes), with ``on_scene()`` called after
+    every scene so a progress bar can follow a stage that takes minutes."""
+    from womd_io.codec import scenario_to_proto
+    from womd_io.synthetic import generate_scenario
+    from womd_io.synthetic.shards import shard_name, shard_scene_indices
+    from womd_io.tfrecord import write_records
+
+    if num_scenes < 0 or num_shards < 1 or seed < 0:
+        raise ValueError(
+            f"need num_scenes >= 0, num_shards >= 1, seed >= 0; got {num_scenes}, "
+            f"{num_shards}, {seed}"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    for shard in range(num_shards):
+
+        def payloads(indices: range = shard_scene_indices(num_scenes, num_shards, shard)):
+            for i in indices:
+                scn = generate_scenario(seed, config, index=i)
+                yield scenario_to_proto(scn).SerializeToString()
+                if on_scene is not None:
+                    on_scene()
+
+        path = out_dir / shard_name(shard, num_shards)
+        write_records(path, payloads())
+        paths.append(path)
+    return paths
+
+
 def synthesise_split(
     out: Path,
     num_train: int,
@@ -427,20 +482,20 @@ def synthesise_split(
     seed: int,
     preset: str = "womd",
     num_shards: int = 4,
+    on_scene: Callable[[], None] | None = None,
 ) -> tuple[list[Path], list[Path]]:
     """TFRecord shards of a training set (``seed``) and a held-out set (``seed`` +
     :data:`HELDOUT_SEED_OFFSET`) under ``out/train`` and ``out/heldout``: the two sets share no
-    map or agent."""
-    from womd_io.synthetic import SynthConfig, write_synthetic_shards
+    map or agent. ``on_scene()`` is called after every generated scene."""
+    from womd_io.synthetic import SynthConfig
 
     synth = SynthConfig.preset(preset)
-    train = write_synthetic_shards(
-        out / "train", num_train, max(1, min(num_shards, num_train)), seed=seed, config=synth
+    shards = max(1, min(num_shards, num_train))
+    train = write_shards_with_progress(out / "train", num_train, shards, seed, synth, on_scene)
+    held = write_shards_with_progress(
+        out / "heldout", num_heldout, 1, seed + HELDOUT_SEED_OFFSET, synth, on_scene
     )
-    held = write_synthetic_shards(
-        out / "heldout", num_heldout, 1, seed=seed + HELDOUT_SEED_OFFSET, config=synth
-    )
-    return [Path(p) for p in train], [Path(p) for p in held]
+    return train, held
 
 
 def convert_shards(shards: Sequence[Path], dst: Path, workers: int = 1) -> Path:
@@ -465,11 +520,17 @@ def load_graphs(
 
 
 def _synthesise(cfg: DemoConfig, stages: _Stages) -> tuple[list[Path], list[Path]]:
-    stages.start("synthesise", 1)
-    stages.update("synthesise", info=f"{cfg.num_train} + {cfg.num_heldout} scenes")
+    total = cfg.num_train + cfg.num_heldout
+    stages.start("synthesise", total)
+    done = [0]
+
+    def tick() -> None:
+        done[0] += 1
+        stages.update("synthesise", completed=done[0], info=f"scene {done[0]}/{total}")
+
     shards = synthesise_split(
         cfg.out / "synthetic", cfg.num_train, cfg.num_heldout, cfg.seed, cfg.synth_preset,
-        cfg.num_shards,
+        cfg.num_shards, tick,
     )  # fmt: skip
     stages.finish("synthesise", f"{cfg.num_train} train + {cfg.num_heldout} held-out scenes")
     return shards
@@ -584,9 +645,7 @@ def _real_scene(
     return info
 
 
-def run_demo(
-    cfg: DemoConfig, console: Console | None = None, progress: bool = True
-) -> DemoResult:
+def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = True) -> DemoResult:
     """Run every stage (see the module docstring); returns a :class:`DemoResult`."""
     import torch
 

@@ -26,7 +26,9 @@ model against constant velocity.
 def register(app: typer.Typer) -> None:
     """Add the ``demo`` command to ``app``."""
 
-    @app.command("demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 4")
+    @app.command(
+        "demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 4"
+    )
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (created)"),
         minutes: Optional[float] = typer.Option(  # noqa: UP045
@@ -44,7 +46,8 @@ def register(app: typer.Typer) -> None:
             None, "--pictures", min=0, help="held-out scenes drawn"
         ),
         require_target: bool = typer.Option(
-            False, "--require-target",
+            False,
+            "--require-target",
             help="exit with status 3 when minFDE@8s is not 15 % below constant velocity",
         ),  # fmt: skip
         progress: bool = typer.Option(True, help="show progress"),

@@ -9,6 +9,7 @@ scene.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from sparmodel.config import ModelConfig
@@ -125,6 +126,19 @@ class EdgeEncoder(nn.Module):
         self.norm = nn.LayerNorm(h)
 
     def forward(self, attr: torch.Tensor, relation: int, kind: torch.Tensor) -> torch.Tensor:
+        code = relation * NUM_EDGE_KINDS + kind.clamp(0, NUM_EDGE_KINDS - 1)
+        # first layer of the MLP on [geometry, type embedding], computed without materialising
+        # the [E, 4 + h] concatenation: W [g; t] = W_g g + (W_t t), and W_t t is evaluated once
+        # per type code (25 rows) and gathered, instead of once per edge
+        first = self.mlp[0]
+        assert isinstance(first, nn.Linear)
+        w_geo, w_type = first.weight[:, :4], first.weight[:, 4:]
+        type_term = F.linear(self.type_embedding.weight, w_type)  # [codes, h]
+        x = F.linear(attr * self.inv_scale, w_geo, first.bias) + type_term[code]
+        return self.norm(self.mlp[1:](x))
+
+    def forward_concat(self, attr: torch.Tensor, relation: int, kind: torch.Tensor) -> torch.Tensor:
+        """Reference implementation of :meth:`forward` (explicit concatenation)."""
         code = relation * NUM_EDGE_KINDS + kind.clamp(0, NUM_EDGE_KINDS - 1)
         x = torch.cat([attr * self.inv_scale, self.type_embedding(code)], dim=-1)
         return self.norm(self.mlp(x))

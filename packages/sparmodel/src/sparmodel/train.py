@@ -51,7 +51,9 @@ class TrainConfig:
     """Everything ``sparmodel train`` takes. ``batch_scenes`` is per rank; ``max_nodes`` bounds
     agents + lanes per batch; ``stop_after`` ends this invocation after that many completed
     epochs (the schedule still spans ``epochs``); ``max_steps_per_epoch`` truncates epochs
-    (smoke runs, benchmarks); ``model_overrides`` replace :class:`ModelConfig` fields."""
+    (smoke runs, benchmarks); ``model_overrides`` replace :class:`ModelConfig` fields.
+    With ``max_nodes`` the batch count of an epoch depends on its shuffle; every epoch runs the
+    first epoch's count of steps (the cosine schedule's length), skipping a surplus batch."""
 
     cache: str
     out: str
@@ -411,6 +413,12 @@ def train(
     if val_set is None and cfg.val_cache is not None:
         val_set = SceneDataset(cfg.val_cache)
     if val_set is not None:
+        gt, gv = train_set.graph_config, val_set.graph_config
+        if gt is not None and gv is not None and gt != gv:
+            raise ValueError(
+                f"training cache {cfg.cache} and validation cache {cfg.val_cache} were built "
+                f"with different graph configs: {gt} vs {gv}"
+            )
         val_sampler = SceneBatchSampler(
             len(val_set),
             cfg.batch_scenes,
@@ -486,6 +494,7 @@ def train(
                     sampler.state_dict(),
                     dataclasses.asdict(cfg),
                     record,
+                    graph_config=train_set.graph_config,
                 )
                 os.replace(_copy(path, out / f".{LAST_CHECKPOINT}.tmp"), last_path)
                 saved_path = last_path

@@ -40,6 +40,7 @@ from sparmodel.bench.scenes import (
     SceneSource,
     make_batches,
     open_pool,
+    order_typical,
     paper_fit,
     select_scenes,
 )
@@ -215,7 +216,7 @@ def run_bench(opts: BenchOptions, log: Log = print) -> dict[str, Any]:
         raise ValueError(
             f"the largest batch needs {largest} scenes but the source has {len(pool.graphs)}"
         )
-    order = select_scenes(pool.graphs, largest)
+    order = order_typical(pool.graphs, select_scenes(pool.graphs, largest))
     graphs = [pool.graphs[i] for i in order]
     ids = [g.scenario_ids[0] for g in graphs]
     batches, collate_s = make_batches(graphs, sorted(opts.sizes))

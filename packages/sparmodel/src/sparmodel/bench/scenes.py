@@ -7,9 +7,10 @@ existing graph cache (or a folder of caches, one per config). Never random tenso
 
 The batches are prefixes of one scene order: ``batch(n)`` is the first ``n`` scenes collated
 with :func:`scenegraph.collate.collate`, as the paper batches WOMD scenes into one
-block-diagonal graph ("Scaling to Regional-level Trajectory Generation"). The order is chosen
+block-diagonal graph ("Scaling to Regional-level Trajectory Generation"). The scenes are chosen
 so that the 80-scene batch holds the paper's 5,620 agents and 17,463 lanes within 10 %
-(:func:`select_scenes`); every size's counts are reported next to its timings.
+(:func:`select_scenes`) and ordered most typical first (:func:`order_typical`); every size's
+counts are reported next to its timings.
 """
 
 from __future__ import annotations
@@ -257,6 +258,25 @@ def select_scenes(
         chosen[i], spare[j] = in_s, out_s
         sa, sl = float(na[i, j]), float(nl[i, j])
     return sorted(chosen)
+
+
+def order_typical(
+    graphs: Sequence[SceneGraph],
+    indices: Sequence[int],
+    agents_per_scene: float = PAPER_AGENTS_80 / 80,
+    lanes_per_scene: float = PAPER_LANES_80 / 80,
+) -> list[int]:
+    """``indices`` reordered so the most typical scenes come first.
+
+    A scene's distance from typical is ``|agents / agents_per_scene - 1| + |lanes /
+    lanes_per_scene - 1|`` (the paper's 80-scene means: 70.25 agents, 218.3 lanes), so the 1-,
+    2- and 4-scene batches are WOMD-average scenes rather than whatever comes first; ties keep
+    cache order. The set of scenes (and so the largest batch) is unchanged.
+    """
+    agents, lanes = scene_counts([graphs[i] for i in indices])
+    score = np.abs(agents / agents_per_scene - 1.0) + np.abs(lanes / lanes_per_scene - 1.0)
+    order = np.argsort(score, kind="stable")
+    return [int(indices[k]) for k in order]
 
 
 def make_batches(

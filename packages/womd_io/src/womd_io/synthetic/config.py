@@ -52,7 +52,7 @@ class SynthConfig:
     arterial_speed_mph: tuple[float, ...] = (30.0, 35.0, 40.0, 45.0)
     local_speed_mph: tuple[float, ...] = (20.0, 25.0, 30.0)
     lane_width: Range = (3.3, 3.8)
-    lanes_per_scene: Range = (125.0, 291.0)  # target lane count per scene (gives a mean of ~218)
+    lanes_per_scene: Range = (138.0, 300.0)  # target lane count per scene (mean ~218)
     piece_length: Range = (8.0, 80.0)  # allowed lengths of the pieces lanes are cut into [m]
     stop_sign_probability: float = 0.8  # local x local crossing: all-way stop, else signal
     warp_amplitude: Range = (0.0, 6.0)  # smooth bend of the whole map [m]
@@ -68,7 +68,7 @@ class SynthConfig:
     all_red_time: float = 1.0
 
     # --- vehicles (IDM, Treiber et al. 2000) ---
-    vehicle_density: Range = (42.0, 72.0)  # vehicles per km of lane at the start
+    vehicle_density: Range = (46.0, 74.0)  # vehicles per km of lane at the start
     local_density_factor: float = 0.6  # local roads carry less traffic than arterials
     arrival_rate: Range = (0.03, 0.08)  # new vehicles per second per map-entry lane
     truck_fraction: float = 0.06

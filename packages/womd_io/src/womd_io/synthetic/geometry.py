@@ -32,8 +32,10 @@ def resample(xy: F64, spacing: float, extra: F64 | None = None) -> tuple[F64, F6
     out[0], out[-1] = xy[0], xy[-1]
     ex: F64 | None = None
     if extra is not None:
-        ex = np.interp(q, cum, extra) if extra.ndim == 1 else np.stack(
-            [np.interp(q, cum, extra[:, c]) for c in range(extra.shape[1])], axis=1
+        ex = (
+            np.interp(q, cum, extra)
+            if extra.ndim == 1
+            else np.stack([np.interp(q, cum, extra[:, c]) for c in range(extra.shape[1])], axis=1)
         )
     return out, ex
 

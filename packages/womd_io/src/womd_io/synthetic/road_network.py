@@ -319,9 +319,7 @@ class _Builder:
                 stop = local and rng.random() < cfg.stop_sign_probability
                 control = Control.ALL_WAY_STOP if stop else Control.SIGNAL
                 inter_index[r, c] = len(self.intersections)
-                self.intersections.append(
-                    IntersectionPlan(np.array([xs[c], ys[r]]), control, legs)
-                )
+                self.intersections.append(IntersectionPlan(np.array([xs[c], ys[r]]), control, legs))
         # road segments: each road's nodes along its axis (stub ends and intersections)
         road_nodes = []
         for r, hr in enumerate(hroads):
@@ -400,7 +398,7 @@ class _Builder:
         return box, box + self.cw_width + 1.0
 
     def _road_segments(self, rd: _Road, nodes: list[tuple[float, int]], crossing: list[float]):
-        cfg, rng = self.cfg, self.rng
+        _cfg, rng = self.cfg, self.rng
         axis = np.array([0.0, 1.0]) if rd.vertical else np.array([1.0, 0.0])
 
         def point(station: float) -> F64:
@@ -428,7 +426,9 @@ class _Builder:
             for side in (+1, -1):
                 e0 = point(sa + box_a) + side * nrm * rd.half
                 e1 = point(sb - box_b) + side * nrm * rd.half
-                edges[side] = self._add_line(line(e0, e1), int(RoadEdgeType.ROAD_EDGE_BOUNDARY), True)
+                edges[side] = self._add_line(
+                    line(e0, e1), int(RoadEdgeType.ROAD_EDGE_BOUNDARY), True
+                )
                 if not rd.arterial:
                     k0 = point(lo) + side * nrm * (rd.half + 1.0)
                     k1 = point(hi) + side * nrm * (rd.half + 1.0)
@@ -466,16 +466,21 @@ class _Builder:
                         jit = rng.uniform(-0.3, 0.3, size=npieces - 1) * seg_len / npieces
                         base[1:-1] = np.sort(base[1:-1] + jit)
                     cuts = base
-                    lane_ids = []
+                    lane_ids: list[int] = []
+                    # plan points of the whole lane line every 4 m plus the cut stations; the
+                    # pieces are slices of it (sharing their end points)
+                    st_all = np.unique(np.concatenate([np.arange(0.0, seg_len, 4.0), cuts]))
+                    cut_at = np.searchsorted(st_all, cuts)
+                    pts_all = (start + right * (k + 0.5) * w)[None, :] + st_all[:, None] * u[
+                        None, :
+                    ]
+                    lb = BoundarySegment(0, 0, self._lid(centre_id if k == 0 else seps[k - 1]),
+                                         int(RoadLineType.SOLID_DOUBLE_YELLOW if k == 0 else RoadLineType.BROKEN_SINGLE_WHITE))  # fmt: skip
+                    rb = BoundarySegment(0, 0, self._lid(seps[k] if k < n - 1 else right_edge),
+                                         int(RoadLineType.BROKEN_SINGLE_WHITE if k < n - 1 else RoadLineType.UNKNOWN))  # fmt: skip
                     for p in range(npieces):
-                        t0, t1 = float(cuts[p]), float(cuts[p + 1])
-                        off = right * (k + 0.5) * w
-                        pts = line(start + off + u * t0, start + off + u * t1)
-                        st = t0 + (t1 - t0) * np.arange(pts.shape[0]) / (pts.shape[0] - 1)
-                        lb = BoundarySegment(0, 0, self._lid(centre_id if k == 0 else seps[k - 1]),
-                                             int(RoadLineType.SOLID_DOUBLE_YELLOW if k == 0 else RoadLineType.BROKEN_SINGLE_WHITE))  # fmt: skip
-                        rb = BoundarySegment(0, 0, self._lid(seps[k] if k < n - 1 else right_edge),
-                                             int(RoadLineType.BROKEN_SINGLE_WHITE if k < n - 1 else RoadLineType.UNKNOWN))  # fmt: skip
+                        i0, i1 = int(cut_at[p]), int(cut_at[p + 1]) + 1
+                        pts, st = pts_all[i0:i1], st_all[i0:i1]
                         li = self._add_lane(
                             pts, st, line_id=line_id, speed_mph=rd.speed, position=k,
                             arterial=rd.arterial,
@@ -678,9 +683,7 @@ class _Builder:
             p = tab.xy[sel]
             d = cw.b - cw.a
             side = d[0] * (p[:, 1] - cw.a[1]) - d[1] * (p[:, 0] - cw.a[0])
-            i = np.flatnonzero(
-                (side[:-1] * side[1:] < 0) & (owner[sel[:-1]] == owner[sel[1:]])
-            )
+            i = np.flatnonzero((side[:-1] * side[1:] < 0) & (owner[sel[:-1]] == owner[sel[1:]]))
             if i.size == 0:
                 continue
             w = side[i] / (side[i] - side[i + 1])
@@ -778,7 +781,7 @@ def _lane_table(lanes: list[LanePlan], rng: np.random.Generator) -> LaneTable:
     seg_lane = np.repeat(np.arange(nl), count)[:-1]
     inner = np.ones(seg.shape[0], dtype=bool)
     inner[(offset + count - 1)[:-1]] = False  # the joins between consecutive lanes
-    length = np.bincount(seg_lane[inner], weights=seg[inner], minlength=nl)
+    length = np.bincount(seg_lane[inner], weights=seg[inner], minlength=nl).astype(np.float64)
     spacing = length / (count - 1)
     deg = max(1, max(len(ln.exit) for ln in lanes))
     exits = np.full((nl, deg), -1, dtype=np.int64)
@@ -818,7 +821,9 @@ def _lane_table(lanes: list[LanePlan], rng: np.random.Generator) -> LaneTable:
     )  # fmt: skip
 
 
-def build_road_network(rng: np.random.Generator, cfg: SynthConfig, max_tries: int = 20) -> RoadNetwork:
+def build_road_network(
+    rng: np.random.Generator, cfg: SynthConfig, max_tries: int = 20
+) -> RoadNetwork:
     """Sample a road network whose lane count lies in ``[cfg.min_lanes, cfg.max_lanes]``.
 
     Networks outside the range are resampled (up to ``max_tries`` times; the last one is kept).

@@ -100,12 +100,14 @@ def _parked(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig) -> tup
     return np.concatenate(pos), np.concatenate(hdg)
 
 
-def generate_scene(seed: int, config: SynthConfig | None = None, index: int = 0) -> SyntheticScene:
+def generate_scene(
+    seed: int, config: SynthConfig = SynthConfig(), index: int = 0
+) -> SyntheticScene:
     """Generate scene ``index`` of the synthetic dataset with ``seed``: scenario and truth.
 
     Deterministic: the numpy generator is seeded with ``SeedSequence([seed, index])``.
     """
-    cfg = SynthConfig() if config is None else config
+    cfg = config
     rng = _rng(seed, index)
     net = build_road_network(rng, cfg)
     signals = build_signal_plan(net, rng, cfg)
@@ -307,6 +309,11 @@ def _map_features(net: RoadNetwork, base: int, with_z) -> tuple[MapFeature, ...]
 
     nl = net.num_lanes
     feats: list[MapFeature] = []
+    # transform every polyline at once, then split
+    polys = [ln.xy for ln in net.lanes] + [lp.xy for lp in net.lines]
+    polys += [sg.position[None, :] for sg in net.stop_signs] + [cw.polygon for cw in net.crosswalks]
+    cuts = np.cumsum([p.shape[0] for p in polys])[:-1]
+    pts = iter(np.split(with_z(np.concatenate(polys)), cuts))
 
     def nb(n: LaneNeighbor) -> LaneNeighbor:
         return LaneNeighbor(
@@ -323,8 +330,12 @@ def _map_features(net: RoadNetwork, base: int, with_z) -> tuple[MapFeature, ...]
     for i, ln in enumerate(net.lanes):
         feats.append(
             MapFeature(
-                id=i + base, kind=MapFeatureKind.LANE, points=with_z(ln.xy),
-                lane_type=ln.lane_type, speed_limit_mph=ln.speed_mph, interpolating=False,
+                id=i + base,
+                kind=MapFeatureKind.LANE,
+                points=next(pts),
+                lane_type=ln.lane_type,
+                speed_limit_mph=ln.speed_mph,
+                interpolating=False,
                 entry_lanes=tuple(e + base for e in ln.entry),
                 exit_lanes=tuple(e + base for e in ln.exit),
                 left_neighbors=tuple(nb(x) for x in ln.left_neighbors),
@@ -338,24 +349,27 @@ def _map_features(net: RoadNetwork, base: int, with_z) -> tuple[MapFeature, ...]
             MapFeature(
                 id=nl + j + base,
                 kind=MapFeatureKind.ROAD_EDGE if lp.is_edge else MapFeatureKind.ROAD_LINE,
-                points=with_z(lp.xy), line_type=lp.type_code,
+                points=next(pts),
+                line_type=lp.type_code,
             )
         )
     fid = nl + len(net.lines) + base
     for sg in net.stop_signs:
         feats.append(
             MapFeature(
-                id=fid, kind=MapFeatureKind.STOP_SIGN, points=with_z(sg.position[None, :]),
+                id=fid,
+                kind=MapFeatureKind.STOP_SIGN,
+                points=next(pts),
                 controlled_lanes=tuple(c + base for c in sg.lanes),
             )  # fmt: skip
         )
         fid += 1
-    for cw in net.crosswalks:
-        feats.append(MapFeature(id=fid, kind=MapFeatureKind.CROSSWALK, points=with_z(cw.polygon)))
+    for _ in net.crosswalks:
+        feats.append(MapFeature(id=fid, kind=MapFeatureKind.CROSSWALK, points=next(pts)))
         fid += 1
     return tuple(feats)
 
 
-def generate_scenario(seed: int, config: SynthConfig | None = None, index: int = 0) -> Scenario:
+def generate_scenario(seed: int, config: SynthConfig = SynthConfig(), index: int = 0) -> Scenario:
     """One synthetic WOMD scenario (see :func:`generate_scene` for the ground truth too)."""
     return generate_scene(seed, config, index).scenario

@@ -79,7 +79,7 @@ def validity(
         visible[tt[hidden.any(axis=1)], aa[hidden.any(axis=1)]] = False
     valid = visible.T.copy()  # [N, T]
     # random missed detections
-    drop = rng.random(n) < cfg.dropout_probability
+    drop: B = np.asarray(rng.random(n) < cfg.dropout_probability)
     lo, hi = cfg.dropout_length
     length = rng.integers(lo, hi + 1, size=n)
     start = rng.integers(0, max(steps - 1, 1), size=n)

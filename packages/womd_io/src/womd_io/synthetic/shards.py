@@ -52,7 +52,9 @@ def write_synthetic_shards(
 
         def payloads(indices: range = idx) -> Iterator[bytes]:
             for i in indices:
-                yield scenario_to_proto(generate_scenario(seed, config, index=i)).SerializeToString()
+                yield scenario_to_proto(
+                    generate_scenario(seed, config, index=i)
+                ).SerializeToString()
 
         path = out / shard_name(shard, num_shards)
         write_records(path, payloads())

@@ -50,9 +50,7 @@ class SignalPlan:
     walk: B
 
 
-def build_signal_plan(
-    net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig
-) -> SignalPlan:
+def build_signal_plan(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig) -> SignalPlan:
     steps = cfg.total_steps
     t = np.arange(steps) * cfg.dt
     tab = net.table

@@ -58,7 +58,7 @@ KEY = 1.0e4  # lane * KEY + s orders agents along lanes (lanes are shorter than 
 YELLOW_DECEL = 3.0  # m/s^2: a vehicle stops for yellow when it can at this deceleration
 STOP_WAIT = 1.0  # s at an all-way stop line before the vehicle may go
 MAX_DECEL = 8.0
-
+LC_PERIOD = 5  # simulation steps between lane-change decisions (1 s)
 
 
 @dataclass(frozen=True)
@@ -109,7 +109,7 @@ class _Routes:
         self.nl = nl
 
     def next(self, lane: I64) -> I64:
-        u = self.rng.random(lane.shape[0])
+        u = np.asarray(self.rng.random(lane.shape[0]))
         j = (u[:, None] >= self.cum[lane]).sum(axis=1)
         j = np.minimum(j, self.exits.shape[1] - 1)
         return self.exits[lane, j]
@@ -144,7 +144,9 @@ def _place_initial(
         pos = t0 + pos[pos < t1 - t0]
         k = np.searchsorted(tab.station0[pieces], pos, side="right") - 1
         lane = pieces[np.clip(k, 0, pieces.size - 1)]
-        frac = (pos - tab.station0[lane]) / np.maximum(tab.station1[lane] - tab.station0[lane], 1e-9)
+        frac = (pos - tab.station0[lane]) / np.maximum(
+            tab.station1[lane] - tab.station0[lane], 1e-9
+        )
         lanes_out.append(lane)
         s_out.append(np.clip(frac, 0.0, 1.0) * tab.length[lane])
     if not lanes_out:
@@ -287,8 +289,6 @@ def simulate_traffic(
     ghost_off = np.zeros(n)
     stop_time = np.full(n, np.inf)
     released = np.full(n, -2, dtype=np.int64)
-    dip_until = np.full(n, -1.0)
-    dip_factor = np.ones(n)
     cache = _RouteCache(n, ROUTE)
     kidx = np.arange(ROUTE)
 
@@ -305,21 +305,33 @@ def simulate_traffic(
 
     refresh(np.arange(n0))
 
-    # ---- outputs -------------------------------------------------------------------------
-    out_lane = np.full((steps, n), -1, dtype=np.int64)
-    out_s = np.zeros((steps, n))
-    out_v = np.zeros((steps, n))
-    out_a = np.zeros((steps, n))
-    out_leader = np.full((steps, n), -1, dtype=np.int64)
-    out_gap = np.full((steps, n), np.inf)
+    n_sim = -(-steps // sub)
+    # ---- outputs, one row per simulation step ---------------------------------------------
+    rec_lane = np.full((n_sim, n), pad, dtype=np.int64)
+    rec_next = np.full((n_sim, n), pad, dtype=np.int64)
+    rec_s = np.zeros((n_sim, n))
+    rec_v = np.zeros((n_sim, n))
+    rec_a = np.zeros((n_sim, n))
+    rec_lead = np.full((n_sim, n), -1, dtype=np.int64)
+    rec_gap = np.full((n_sim, n), np.inf)
     n_lc = 0
     events: list[tuple[int, int, float, float]] = []  # lane changes: agent, step, duration, d0
     agents = np.arange(n)
     lane_ids = np.arange(nl + 1) * KEY
 
-    n_sim = -(-steps // sub)
-    dip_draw = rng.random((n_sim, n)) < cfg.speed_dip_rate * dts
-    lc_draw = rng.random((n_sim, n)) < cfg.lane_change_rate * dts
+    # random slow-downs, drawn for the whole run: a dip starting at step u lasts its duration
+    # (a new one replaces it); dip_fac[u, i] multiplies the desired speed
+    starts = (rng.random((n_sim, n)) < cfg.speed_dip_rate * dts) & ~is_cyc[None, :]
+    dur_steps = np.ceil(rng.uniform(*cfg.speed_dip_duration, (n_sim, n)) / dts)
+    fac = rng.uniform(*cfg.speed_dip_factor, (n_sim, n))
+    su = np.arange(n_sim)[:, None]
+    last = np.maximum.accumulate(np.where(starts, su, -1), axis=0)
+    lc_ = np.maximum(last, 0)
+    col = np.arange(n)[None, :]
+    in_dip = (last >= 0) & (su < last + dur_steps[lc_, col])
+    dip_fac = np.where(in_dip, fac[lc_, col], 1.0)
+    # lane-change decisions are taken once per LC_PERIOD simulation steps
+    lc_draw = rng.random((n_sim, n)) < cfg.lane_change_rate * dts * LC_PERIOD
     for u in range(n_sim):
         t = u * sub  # recorded step at the start of this simulation step
         now = t * dt
@@ -362,7 +374,9 @@ def simulate_traffic(
         f_dist = cache.cum[:, 1:] + first_s[ahead] - s[:, None]
         kb = np.argmin(f_dist, axis=1)
         d_route = f_dist[agents, kb]
-        lead = np.where(same, s_idx[nxt], np.where(np.isfinite(d_route), first_idx[ahead][agents, kb], -1))
+        lead = np.where(
+            same, s_idx[nxt], np.where(np.isfinite(d_route), first_idx[ahead][agents, kb], -1)
+        )
         lead_d = np.where(same, s_s[nxt] - s, d_route)
         la = np.maximum(lead, 0)
         gap = np.where(lead >= 0, lead_d - half_len - half_len[la], np.inf)
@@ -372,16 +386,13 @@ def simulate_traffic(
         d_line = cache.cum[:, 1:] - s[:, None]  # [N, K-1] distance to the start of route lanes
         v_allow = np.sqrt(cache.lim[:, 1:] ** 2 + 2.0 * b_comf[:, None] * np.maximum(d_line, 0.0))
         v0 = np.minimum(cache.lim[:, 0], v_allow.min(axis=1))
-        start = dip_draw[u] & (dip_until < now) & ~is_cyc
-        if start.any():
-            k = int(start.sum())
-            dip_until[start] = now + rng.uniform(*cfg.speed_dip_duration, k)
-            dip_factor[start] = rng.uniform(*cfg.speed_dip_factor, k)
-        v0 = np.maximum(np.where(dip_until >= now, v0 * dip_factor, v0), 0.1)
+        v0 = np.maximum(v0 * dip_fac[u], 0.1)
 
         # ---- standing obstacles: red / yellow lights, stop lines, pedestrians --------------
         must = red[t][ahead] | cache.stop[:, 1:] & (released[:, None] != ahead)
-        must |= yellow[t][ahead] & (d_line - half_len[:, None] > (v * v / (2 * YELLOW_DECEL))[:, None])
+        must |= yellow[t][ahead] & (
+            d_line - half_len[:, None] > (v * v / (2 * YELLOW_DECEL))[:, None]
+        )
         # IDM keeps s0 to a standing obstacle: shift obstacles by s0 so that the front stops
         # about 1 m before a stop line and 1.5 m before a crosswalk
         obst = np.where(must, d_line, np.inf).min(axis=1) - half_len - 1.0
@@ -417,25 +428,13 @@ def simulate_traffic(
                         busy = np.append(busy, c)
 
         # ---- record the states of this step (constant acceleration inside it) ---------------
-        for j in range(sub):
-            tj = t + j
-            if tj >= steps:
-                break
-            if j == 0:
-                out_lane[tj], out_s[tj], out_v[tj] = lane, s, v
-            else:
-                tau = j * dt
-                vj = v + acc * tau
-                sj = np.where(vj < 0, s + v * v / (2.0 * np.maximum(-acc, 1e-6)), s + v * tau + 0.5 * acc * tau * tau)  # fmt: skip
-                over_j = sj >= lane_len[lane]
-                nxt_lane = np.where(route[:, 1] >= 0, route[:, 1], pad)
-                out_lane[tj] = np.where(over_j, nxt_lane, lane)
-                out_s[tj] = np.where(over_j, sj - lane_len_r[lane], sj)
-                out_v[tj] = np.maximum(vj, 0.0)
-            out_a[tj], out_leader[tj], out_gap[tj] = acc, lead, gap
+        rec_lane[u], rec_next[u], rec_s[u], rec_v[u] = lane, route[:, 1], s, v
+        rec_a[u], rec_lead[u], rec_gap[u] = acc, lead, gap
 
         # ---- discretionary lane changes (few candidates per step) -------------------------
-        lc_cand = np.flatnonzero(lc_draw[u] & active & ~is_cyc & (lc_left <= 0) & (v > 2.0))
+        lc_cand = np.zeros(0, dtype=np.int64)
+        if u % LC_PERIOD == 0:
+            lc_cand = np.flatnonzero(lc_draw[u] & active & ~is_cyc & (lc_left <= 0) & (v > 2.0))
         if lc_cand.size:
             lc_cand = lc_cand[has_nb[lane[lc_cand]]]
         if lc_cand.size:
@@ -477,6 +476,22 @@ def simulate_traffic(
             refresh(over)
             over = over[s[over] >= lane_len[lane[over]]]
 
+    # ---- the recorded 10 Hz states inside each simulation step (constant acceleration) -----
+    tt = np.arange(steps)
+    uu = tt // sub
+    tau = ((tt % sub) * dt)[:, None]
+    out_lane, nxt_lane = rec_lane[uu], rec_next[uu]
+    s_u, v_u, out_a = rec_s[uu], rec_v[uu], rec_a[uu]
+    out_leader, out_gap = rec_lead[uu], rec_gap[uu]
+    vj = v_u + out_a * tau
+    sj = np.where(
+        vj < 0, s_u + v_u * v_u / (2.0 * np.maximum(-out_a, 1e-6)),
+        s_u + v_u * tau + 0.5 * out_a * tau * tau,
+    )  # fmt: skip
+    over_j = sj >= lane_len[out_lane]
+    out_s = np.where(over_j, sj - lane_len_r[out_lane], sj)
+    out_lane = np.where(over_j, np.where(nxt_lane >= 0, nxt_lane, pad), out_lane)
+    out_v = np.maximum(vj, 0.0)
     # ---- positions and headings of every recorded state at once ----------------------------
     valid = out_lane < pad
     out_lane = np.where(valid, out_lane, -1)
@@ -485,7 +500,6 @@ def simulate_traffic(
     out_gap = np.where(close, out_gap, np.inf)
     # lateral offsets: lane-change blends (smoothstep) and the cyclists' bias to the right
     out_d = np.where(valid, bias[None, :] * cyc_off[np.where(valid, out_lane, pad)], 0.0)
-    tt = np.arange(steps)
     for i, t_start, dur, d0 in events:
         # recorded before the change at step t_start; on the new lane from the next step
         prog = np.clip((tt[t_start + 1 :] - t_start) * dt / dur, 0.0, 1.0)
