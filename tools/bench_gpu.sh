@@ -95,7 +95,7 @@ model, _ = build_model(ModelSpec(preset="paper"), device)
 batch = GraphBatch.from_graph(g, device)
 print(f"{n} scenes: agents {batch.num_agents}, lanes {batch.num_lanes}, "
       + ", ".join(f"{k} {e.num_edges}" for k, e in batch.edges.items()))
-for name, ms in module_times(model, batch, runs=10, depth=1).items():
+for name, ms in module_times(model, batch, runs=10, depth=2).items():
     print(f"{ms:10.3f} ms  {name}")
 print(op_table(model, batch, runs=5))
 PYEOF

@@ -1,10 +1,10 @@
-"""``sparmodel`` command line (typer): ``train``, ``params``; ``evaluate`` / ``predict`` and
-further commands are registered by :mod:`sparmodel.eval_commands` when it is installed."""
+"""``sparmodel`` command line (typer): ``train``, ``params`` here; ``evaluate`` / ``predict``
+(:mod:`sparmodel.eval_commands`), ``bench`` (:mod:`sparmodel.bench.cli`) and ``demo``
+(:mod:`sparmodel.demo_cli`) are registered from their own modules."""
 
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -121,20 +121,19 @@ def params(
         typer.echo(f"{name:<14}{n:>12,}")
 
 
-def _register_optional() -> None:
-    try:
-        from sparmodel.eval_commands import register
-    except ModuleNotFoundError as exc:
-        if exc.name != "sparmodel.eval_commands":
-            print(f"sparmodel: evaluation commands unavailable ({exc})", file=sys.stderr)
-        return
-    except Exception as exc:  # noqa: BLE001 - a broken plug-in must not break `train`
-        print(f"sparmodel: evaluation commands unavailable ({exc})", file=sys.stderr)
-        return
-    register(app)
+def _register_commands() -> None:
+    # Each command group lives beside the code it drives; importing them here keeps `--help`
+    # complete. Their heavy imports (torch, matplotlib) happen inside the commands.
+    from sparmodel.bench.cli import register as register_bench
+    from sparmodel.demo_cli import register as register_demo
+    from sparmodel.eval_commands import register as register_eval
+
+    register_eval(app)
+    register_bench(app)
+    register_demo(app)
 
 
-_register_optional()
+_register_commands()
 
 if __name__ == "__main__":
     app()

@@ -72,7 +72,7 @@ class BenchOptions:
     dtype: str = "fp32"
     variants: tuple[str, ...] = VARIANTS
     memory: bool = True
-    memory_runs: int = 2
+    memory_runs: int = 1
     flops: bool = True
     threads: int | None = None
     rebuild_timing: bool = True

@@ -29,7 +29,8 @@ it (the IDM is routinely integrated with steps of this size; drivers react with 
 
 Lane changes are discretionary, a simplified MOBIL rule (Kesting, Treiber and Helbing,
 "General lane-changing model MOBIL for car-following models", Transp. Res. Rec. 1999, 2007):
-a random few candidates per step switch to a neighbouring lane when the IDM acceleration
+once per second, random candidates (``lane_change_rate`` per second) switch to a
+neighbouring lane when the IDM acceleration
 there beats the current one by 0.3 m/s^2 (politeness 0.2) and the new follower need not
 brake harder than 3 m/s^2. The lateral move is a smooth 3-5 s blend; during its first half
 the changer is also seen as a leader in the lane it leaves. Vehicles enter the map at
