@@ -91,10 +91,10 @@ def plan(parts: list[str], seeds: list[int]) -> list[tuple[str, float, str, int]
     runs: list[tuple[str, float, str, int]] = []
     if "variants" in parts:
         runs += [(v, 30.0, "OFF", s) for s in seeds for v in VARIANTS]
-    if "radius" in parts:
-        runs += [("full", r, "OFF", seeds[0]) for r in RADII]
     if "strategy" in parts:
         runs += [("full", 10.0, st, seeds[0]) for st in STRATEGIES]
+    if "radius" in parts:  # 30 m last: the variants job (run beside this one) has it already
+        runs += [("full", r, "OFF", seeds[0]) for r in sorted(RADII, key=lambda r: r == 30.0)]
     seen: set[tuple[str, float, str, int]] = set()
     out = []
     for r in runs:
@@ -129,6 +129,13 @@ def main(argv: list[str] | None = None) -> int:
         nargs="*",
         default=[],
         help="with --only-markdown: more result files (e.g. of parallel jobs)",
+    )
+    ap.add_argument(
+        "--skip-from",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="skip runs already finished in these result files (parallel jobs)",
     )
     args = ap.parse_args(argv)
 
@@ -212,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = plan(args.parts, args.seeds)
     for k, (variant, radius, strategy, seed) in enumerate(todo):
         key = run_key(variant, radius, strategy, seed)
-        if key in data["runs"]:
+        if key in data["runs"] or any(key in _load(f)["runs"] for f in args.skip_from):
             continue
         g_tr, g_he = get_graphs(radius, strategy)
         mcfg = ModelConfig.preset(args.preset, variant=variant, **overrides)

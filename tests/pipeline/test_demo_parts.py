@@ -28,7 +28,7 @@ def test_cli_help_has_example() -> None:
     assert res.exit_code == 0, res.output
     for word in ("--out", "--minutes", "--scenes", "--womd", "--seed", "Example"):
         assert word in res.output
-    assert "sparmodel demo --out demo_out --minutes 4" in res.output
+    assert "sparmodel demo --out demo_out --minutes 3" in res.output
 
 
 def test_cli_rejects_bad_values(tmp_path: Path) -> None:
@@ -111,3 +111,22 @@ def test_shards_with_progress_equal_womd_io_shards(tmp_path: Path) -> None:
     assert len(calls) == 3
     with pytest.raises(ValueError, match="num_shards >= 1"):
         write_shards_with_progress(tmp_path / "bad", 3, 0, 5, cfg)
+
+
+def test_demo_config_rejects_unknown_names() -> None:
+    with pytest.raises(ValueError, match="unknown SynthConfig preset 'nope'"):
+        DemoConfig(synth_preset="nope")
+    with pytest.raises(ValueError, match="variant"):
+        DemoConfig(variant="AL+G3")
+    with pytest.raises(ValueError, match="strategy"):
+        DemoConfig(strategy="OXF")
+    with pytest.raises(ValueError, match="threads"):
+        DemoConfig(threads=0)
+
+
+def test_cli_help_defaults_match_config() -> None:
+    res = CliRunner().invoke(_app(), ["demo", "--help"], env={"COLUMNS": "300"})
+    d = DemoConfig()
+    assert f"[default: {d.minutes}]" in res.output
+    assert f"[default: {d.scenes}]" in res.output
+    assert f"[default: {d.pictures}]" in res.output

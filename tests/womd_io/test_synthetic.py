@@ -321,7 +321,7 @@ def test_all_way_stops_and_lane_changes() -> None:
     from womd_io.synthetic.scene import _rng
     from womd_io.synthetic.signals import build_signal_plan
     from womd_io.synthetic.traffic import simulate_traffic
-    from womd_io.synthetic.vulnerable_users import conflict_occupancy, simulate_pedestrians
+    from womd_io.synthetic.vulnerable_users import plan_pedestrians
 
     # a town of local roads only: every intersection is an all-way stop
     cfg = dataclasses.replace(SMALL, arterial_probability=0.0, stop_sign_probability=1.0)
@@ -331,8 +331,7 @@ def test_all_way_stops_and_lane_changes() -> None:
         net = build_road_network(rng, cfg)
         sig = build_signal_plan(net, rng, cfg)
         assert sig.lanes.size == 0 and not sig.red.any()
-        peds = simulate_pedestrians(net, sig, rng, cfg)
-        tr = simulate_traffic(net, sig, conflict_occupancy(net, peds), rng, cfg)
+        tr, _ = simulate_traffic(net, sig, plan_pedestrians(net, rng, cfg), rng, cfg)
         controlled = np.array(sorted({c for sg in net.stop_signs for c in sg.lanes}))
         assert controlled.size > 0
         on = np.isin(tr.lane, controlled)  # [T, N]

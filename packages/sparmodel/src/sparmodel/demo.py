@@ -147,6 +147,15 @@ class DemoConfig:
             raise ValueError(f"num_shards must be >= 1, got {self.num_shards}")
         if self.pictures < 0:
             raise ValueError(f"pictures must be >= 0, got {self.pictures}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        if self.batch_scenes < 1:
+            raise ValueError(f"batch_scenes must be >= 1, got {self.batch_scenes}")
+        from womd_io.synthetic import SynthConfig
+
+        SynthConfig.preset(self.synth_preset)  # raises naming the known presets
+        self.model_config()  # raises for an unknown preset, variant or override
+        self.graph_config()  # raises for a bad radius or strategy
         object.__setattr__(self, "out", Path(self.out))
         if self.womd is not None:
             object.__setattr__(self, "womd", Path(self.womd))
@@ -200,7 +209,8 @@ def auto_threads() -> int:
 
 def find_womd_sample(explicit: Path | None = None, repo_root: Path | None = None) -> Path | None:
     """The real WOMD sample: ``explicit`` (file, or folder holding the sample) when given, else
-    ``$SPARSCENE_DATA/womd/<sample>``, else ``<repo>/../shared/data/womd/<sample>``. ``None``
+    ``$SPARSCENE_DATA/womd/<sample>``, else ``<repo>/../shared/data/womd/<sample>`` (the repo of
+    this file, then the working directory as the repo). ``None``
     when nothing is found; an ``explicit`` path that does not exist raises ``FileNotFoundError``."""
     if explicit is not None:
         p = Path(explicit)
@@ -219,11 +229,14 @@ def find_womd_sample(explicit: Path | None = None, repo_root: Path | None = None
     if env:
         cand = Path(env) / "womd" / WOMD_SAMPLE_NAME
         return cand if cand.is_file() else None
-    root = repo_root if repo_root is not None else _repo_root()
-    if root is None:
-        return None
-    cand = root.parent / "shared" / "data" / "womd" / WOMD_SAMPLE_NAME
-    return cand if cand.is_file() else None
+    roots = [repo_root] if repo_root is not None else [_repo_root(), Path.cwd()]
+    for root in roots:
+        if root is None:
+            continue
+        cand = root.parent / "shared" / "data" / "womd" / WOMD_SAMPLE_NAME
+        if cand.is_file():
+            return cand
+    return None
 
 
 def _repo_root() -> Path | None:
@@ -766,7 +779,7 @@ def _report_info(
         + (f", overrides {cfg.model_overrides}" if cfg.model_overrides else ""),
         "training": f"{len(hist.step)} steps of {budget.batch_scenes} scenes "
         f"({hist.epochs:.1f} epochs) in {cfg.minutes:g} min, AdamW lr {budget.lr:g} "
-        f"cosine to {budget.min_lr:g}, {torch.get_num_threads()} CPU threads",
+        f"cosine to {budget.min_lr:g}, torch CPU threads {torch.get_num_threads()}",
         "checkpoint": str(ckpt),
         "stage timings (s)": ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
     }

@@ -16,7 +16,7 @@ $SPARSCENE_DATA/womd or ../shared/data/womd next to the repository) its scene is
 
 Example:
 
-  sparmodel demo --out demo_out --minutes 4 --scenes 300 --seed 0
+  sparmodel demo --out demo_out --minutes 3 --scenes 250 --seed 0
 
 The report is demo_out/report/metrics.md; the headline line gives held-out minFDE@8s of the
 model against constant velocity.
@@ -25,31 +25,43 @@ model against constant velocity.
 
 def register(app: typer.Typer) -> None:
     """Add the ``demo`` command to ``app``."""
+    from sparmodel.demo import DemoConfig
+
+    defaults = DemoConfig()
 
     @app.command(
-        "demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 4"
+        "demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 3"
     )
     def demo_cmd(
         out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (created)"),
-        minutes: Optional[float] = typer.Option(  # noqa: UP045
-            None, "--minutes", min=0.05, help="training budget in minutes of CPU wall time"
+        minutes: float = typer.Option(
+            defaults.minutes, "--minutes", min=0.05, help="training budget, minutes of wall time"
         ),
-        scenes: Optional[int] = typer.Option(  # noqa: UP045
-            None, "--scenes", min=2, help="synthetic scenes in all (20 % held out, at least 8)"
-        ),
+        scenes: int = typer.Option(
+            defaults.scenes,
+            "--scenes",
+            min=2,
+            help="synthetic scenes in all, 20 % held out (at least 8)",
+        ),  # fmt: skip
         womd: Optional[Path] = typer.Option(  # noqa: UP045
             None, "--womd", help="real WOMD TFRecord (or folder) to draw predictions on"
         ),
         no_womd: bool = typer.Option(False, "--no-womd", help="do not look for the real sample"),
         seed: int = typer.Option(0, "--seed", help="seed of data, initialisation and batches"),
-        pictures: Optional[int] = typer.Option(  # noqa: UP045
-            None, "--pictures", min=0, help="held-out scenes drawn"
+        pictures: int = typer.Option(
+            defaults.pictures, "--pictures", min=0, help="held-out scenes drawn"
         ),
         require_target: bool = typer.Option(
             False,
             "--require-target",
             help="exit with status 3 when minFDE@8s is not 15 % below constant velocity",
         ),  # fmt: skip
+        threads: Optional[int] = typer.Option(  # noqa: UP045
+            None,
+            "--threads",
+            min=1,
+            help="torch CPU threads (default: all cores when idle, else 1)",
+        ),
         progress: bool = typer.Option(True, help="show progress"),
     ) -> None:
         from rich.console import Console
@@ -60,7 +72,7 @@ def register(app: typer.Typer) -> None:
         try:
             cfg = with_overrides(
                 DemoConfig(out=out, seed=seed, womd=womd, search_womd=not no_womd),
-                minutes=minutes, scenes=scenes, pictures=pictures,
+                minutes=minutes, scenes=scenes, pictures=pictures, threads=threads,
             )  # fmt: skip
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc

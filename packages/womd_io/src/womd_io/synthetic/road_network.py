@@ -166,12 +166,13 @@ class RoadNetwork:
     stop_signs: list[StopSignPlan]
     intersections: list[IntersectionPlan]
     table: LaneTable
-    # crosswalk conflicts on lanes: rows (lane, s where the lane enters the crosswalk, crosswalk)
+    # crosswalk conflicts on lanes: rows (lane, s where the lane crosses it, crosswalk)
     conflict_lane: I64
-    conflict_s: F64
+    conflict_s: F64  # arc position on the lane where it crosses the crosswalk centre line
     conflict_crosswalk: I64
     conflict_xy: F64  # [C, 2] where the lane centre crosses the crosswalk centre line
-    kerbs: list[tuple[F64, F64, float]]  # (start, end, speed) of local-road kerbs for parking
+    crosswalk_width: float
+    kerbs: list[tuple[F64, F64, float]]  # (start, end, side) of local-road kerbs for parking
     sidewalks: list[tuple[F64, F64]]  # straight sidewalk stretches (local frame)
 
     @property
@@ -661,6 +662,7 @@ class _Builder:
             lanes=self.lanes, lines=self.lines, crosswalks=self.crosswalks,
             stop_signs=self.stop_signs, intersections=self.intersections, table=table,
             conflict_lane=cl, conflict_s=cs, conflict_crosswalk=cc, conflict_xy=cxy,
+            crosswalk_width=self.cw_width,
             kerbs=[(self.warp(a), self.warp(b), s) for a, b, s in self.kerbs],
             sidewalks=[(self.warp(a), self.warp(b)) for a, b in self.sidewalks],
         )  # fmt: skip
@@ -696,7 +698,7 @@ class _Builder:
             i, w, x, ln = i[first], w[first], x[first], ln[first]
             s_c = cum[sel[i]] + w * tab.spacing[ln]
             lanes_l.append(ln)
-            s_l.append(np.maximum(0.0, s_c - 0.5 * self.cw_width))
+            s_l.append(s_c)
             cw_l.append(np.full(ln.shape[0], ci, dtype=np.int64))
             xy_l.append(x)
         if not lanes_l:

@@ -23,7 +23,7 @@ from .selection import select_tracks_to_predict
 from .sensing import validity
 from .signals import build_signal_plan
 from .traffic import simulate_traffic
-from .vulnerable_users import conflict_occupancy, simulate_pedestrians
+from .vulnerable_users import pedestrian_trajectories, plan_pedestrians
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -111,9 +111,9 @@ def generate_scene(
     rng = _rng(seed, index)
     net = build_road_network(rng, cfg)
     signals = build_signal_plan(net, rng, cfg)
-    peds = simulate_pedestrians(net, signals, rng, cfg)
-    occupied = conflict_occupancy(net, peds)
-    traffic = simulate_traffic(net, signals, occupied, rng, cfg)
+    ped_plan = plan_pedestrians(net, rng, cfg)
+    traffic, ped_prog = simulate_traffic(net, signals, ped_plan, rng, cfg)
+    peds = pedestrian_trajectories(ped_plan, ped_prog, cfg.dt)
     t0, t1 = cfg.burn_in_steps, cfg.burn_in_steps + cfg.num_steps
     steps = cfg.num_steps
     cur = cfg.current_time_index

@@ -47,7 +47,7 @@ import numpy.typing as npt
 from .config import SynthConfig
 from .road_network import LaneTable, RoadNetwork, Turn
 from .signals import SignalPlan
-from .vulnerable_users import sample_cyclists
+from .vulnerable_users import PedestrianPlan, PedestrianStepper, sample_cyclists
 
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
@@ -176,14 +176,15 @@ class _RouteCache:
 def simulate_traffic(
     net: RoadNetwork,
     signals: SignalPlan,
-    occupied: B,
+    peds: PedestrianPlan,
     rng: np.random.Generator,
     cfg: SynthConfig,
-) -> TrafficSim:
-    """Run the lane-following simulation for ``cfg.total_steps`` steps.
+) -> tuple[TrafficSim, F64]:
+    """Run the lane-following simulation (with the pedestrians) for ``cfg.total_steps`` steps.
 
-    ``occupied`` ``[T, C]`` flags crosswalk conflict points with a pedestrian on them. All
-    per-step work is vectorized over the agent pool; inactive agents sit on a padding lane.
+    Returns the lane followers and the pedestrians' arc positions ``[T, P]`` along their
+    paths. All per-step work is vectorized over the agent pool; inactive agents sit on a
+    padding lane.
     """
     tab = net.table
     nl = tab.num_lanes
@@ -245,8 +246,14 @@ def simulate_traffic(
         if j < 2:
             conf_s[ln, j], conf_row[ln, j] = cs, r
             fill[ln] += 1
-    occ_pad = np.concatenate([occupied, np.zeros((steps, 1), bool)], axis=1)
-    conf_row = np.where(np.isfinite(conf_s), conf_row, occupied.shape[1])
+    walkers = PedestrianStepper(peds, net, signals)
+    ped_prog = np.zeros((steps, peds.num))
+    occ_pad = np.zeros(net.conflict_lane.shape[0] + 1, dtype=bool)
+    n_cw = len(net.crosswalks)
+    n_conf = int(net.conflict_lane.shape[0])
+    conflict_cw = np.concatenate([net.conflict_crosswalk, [n_cw]])
+    cw_half = 0.5 * net.crosswalk_width
+    conf_row = np.where(np.isfinite(conf_s), conf_row, net.conflict_lane.shape[0])
     red = np.concatenate([signals.red, np.zeros((steps, 1), bool)], axis=1)
     yellow = np.concatenate([signals.yellow, np.zeros((steps, 1), bool)], axis=1)
     conflict = _connector_conflicts(net)
@@ -397,9 +404,14 @@ def simulate_traffic(
         # IDM keeps s0 to a standing obstacle: shift obstacles by s0 so that the front stops
         # about 1 m before a stop line and 1.5 m before a crosswalk
         obst = np.where(must, d_line, np.inf).min(axis=1) - half_len - 1.0
-        d_cw = cache.cw - s[:, None]
-        d_cw = np.where(occ_pad[t][cache.cw_row] & (d_cw > 0.5), d_cw, np.inf).min(axis=1)
-        gap_obs = np.minimum(obst, d_cw - half_len - 1.5) + s0
+        # a pedestrian on a crosswalk ahead: yield while the front has not reached the
+        # pedestrians' line (the crosswalk centre), stopping 1.5 m before the crosswalk (or as
+        # soon as possible when already on it)
+        ped_pos, ped_hdg = walkers.positions()
+        occ_pad[:-1] = walkers.occupied(ped_pos)
+        d_front = cache.cw - (s + half_len)[:, None]  # [N, 2K] front to the pedestrians' line
+        d_cw = np.where(occ_pad[cache.cw_row] & (d_front > 0.3), d_front, np.inf).min(axis=1)
+        gap_obs = np.minimum(obst, d_cw - cw_half - 1.5) + s0
 
         # ---- IDM (the stronger of the leader and obstacle interaction terms) -----------------
         # (an infinite gap gives a zero interaction term)
@@ -429,6 +441,20 @@ def simulate_traffic(
                         busy = np.append(busy, c)
 
         # ---- record the states of this step (constant acceleration inside it) ---------------
+        # pedestrians: wait at the kerb while a vehicle is on the crosswalk or < 2 s from it
+        # (the inactive agents' route caches are stale: mask them out)
+        beyond = np.where(active, -(length + 1.0), np.inf)[:, None]
+        near = (d_front > beyond) & (d_front < (1.0 + 2.0 * v)[:, None])
+        rows = cache.cw_row[near]
+        blocked_cw = np.zeros(n_cw + 1, dtype=bool)
+        blocked_cw[conflict_cw[rows]] = True
+        veh_on = np.zeros(n_conf + 1, dtype=bool)
+        veh_on[rows[d_front[near] < 1.0]] = True
+        before = walkers.prog
+        walkers.step(t, dts, blocked_cw, veh_on[:-1], ped_pos, ped_hdg)
+        for j in range(sub):  # constant walking speed within the step
+            if t + j < steps:
+                ped_prog[t + j] = before + (walkers.prog - before) * (j / sub)
         rec_lane[u], rec_next[u], rec_s[u], rec_v[u] = lane, route[:, 1], s, v
         rec_a[u], rec_lead[u], rec_gap[u] = acc, lead, gap
 
@@ -518,12 +544,13 @@ def simulate_traffic(
     xy = np.where(valid[..., None], xy, np.nan)
     vel = np.stack([out_v * np.cos(hdg), out_v * np.sin(hdg)], axis=-1)
     vel = np.where(valid[..., None], vel, 0.0)
-    return TrafficSim(
+    sim = TrafficSim(
         xy=xy, heading=hdg, vel=vel, speed=out_v, accel=out_a, lane=out_lane,
         leader=out_leader, gap=out_gap, active=valid, is_cyclist=is_cyc,
         length=length.astype(np.float32), width=width.astype(np.float32),
         height=height.astype(np.float32), lane_changes=n_lc,
     )  # fmt: skip
+    return sim, ped_prog
 
 
 def _lane_changes(

@@ -2,12 +2,13 @@
 
 Crossers walk a four-point path: along the sidewalk towards the corner, across the crosswalk
 from kerb to kerb, and on along the far sidewalk. They wait at the kerb until the crosswalk's
-walk signal allows them to start (see :mod:`.signals`); once on the crosswalk they keep going.
-Walkers follow a sidewalk stretch beside a road; standers stay put. Pedestrians do not react
-to vehicles; vehicles yield to them (see :mod:`.traffic`). Cyclists ride in the lanes and are
+walk signal allows them to start (see :mod:`.signals`) and no vehicle is on the crosswalk;
+once on the crosswalk they keep going, and vehicles yield to them (see :mod:`.traffic`).
+Walkers follow a sidewalk stretch beside a road; standers stay put. Cyclists ride in the lanes and are
 simulated with the vehicles (``traffic``); their parameters are sampled here.
 
-The motion is integrated for all pedestrians at once, one vectorized update per step.
+The motion is integrated for all pedestrians at once, one vectorized update per recorded
+step, inside the traffic simulation loop (:class:`PedestrianStepper`).
 """
 
 from __future__ import annotations
@@ -52,10 +53,49 @@ class PedestrianSim:
         return int(self.xy.shape[1])
 
 
-def simulate_pedestrians(
-    net: RoadNetwork, signals: SignalPlan, rng: np.random.Generator, cfg: SynthConfig
-) -> PedestrianSim:
-    steps = cfg.total_steps
+@dataclass(frozen=True)
+class PedestrianPlan:
+    """Paths and parameters of ``P`` pedestrians (before they move).
+
+    ``paths`` ``[P, W, 2]`` piecewise-linear paths, ``seg`` ``[P, W-1]`` their segment lengths,
+    ``cum`` ``[P, W]`` the arc position of each waypoint, ``hold`` / ``hold_end`` ``[P]`` the
+    arc positions of the near and far kerb of a crosser's crosswalk (inf / -inf for others),
+    ``prog0`` ``[P]`` the initial arc positions.
+    """
+
+    paths: F64
+    seg: F64
+    cum: F64
+    speed: F64
+    hold: F64
+    hold_end: F64
+    crosswalk: I64
+    prog0: F64
+    length: F32
+    width: F32
+    height: F32
+
+    @property
+    def num(self) -> int:
+        return int(self.paths.shape[0])
+
+    def positions(self, progress: F64) -> tuple[F64, F64]:
+        """Positions ``[..., P, 2]`` and path headings ``[..., P]`` at arc positions
+        ``progress`` ``[..., P]``."""
+        k = np.clip((progress[..., None] >= self.cum[:, 1:-1]).sum(axis=-1), 0, WAYPOINTS - 2)
+        ar = np.arange(self.num)
+        c0 = self.cum[ar, k]
+        seglen = np.maximum(self.seg[ar, k], 1e-9)
+        frac = np.clip((progress - c0) / seglen, 0.0, 1.0)[..., None]
+        p0 = self.paths[ar, k]
+        d = self.paths[ar, k + 1] - p0
+        return p0 + frac * d, np.arctan2(d[..., 1], d[..., 0])
+
+
+def plan_pedestrians(
+    net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig
+) -> PedestrianPlan:
+    """Sample the pedestrians of a scene: crossers, walkers and standers."""
     n = int(rng.integers(cfg.pedestrians[0], cfg.pedestrians[1] + 1))
     ncw = len(net.crosswalks)
     paths = np.zeros((n, WAYPOINTS, 2))
@@ -82,6 +122,7 @@ def simulate_pedestrians(
             hold[p] = l1
             hold_end[p] = l1 + float(np.hypot(*(b - a)))
             cw_of[p] = ci
+            # start before the kerb (waiting or walking up to it) or already crossing
             prog[p] = rng.uniform(0.0, hold_end[p] + 2.0)
         else:
             s0, s1 = net.sidewalks[int(rng.integers(len(net.sidewalks)))]
@@ -101,66 +142,100 @@ def simulate_pedestrians(
             paths[p] = pts
     seg = np.linalg.norm(np.diff(paths, axis=1), axis=2)  # [P, W-1]
     cum = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)  # [P, W]
-    total = cum[:, -1]
-    prog = np.minimum(prog, total)
-    walk = signals.walk
-    allowed_cw = np.ones((steps, n), dtype=bool)
-    crossers = cw_of >= 0
-    if crossers.any():
-        allowed_cw[:, crossers] = walk[:, cw_of[crossers]]
-    progress = np.empty((steps, n))
-    for t in range(steps):
-        progress[t] = prog
-        nxt = np.minimum(prog + speed * cfg.dt, total)
-        blocked = (prog <= hold) & (nxt > hold) & ~allowed_cw[t]
-        prog = np.where(blocked, np.minimum(prog, hold), nxt)
-    # positions along the piecewise-linear paths, all steps at once
-    k = np.clip((progress[:, :, None] >= cum[None, :, 1:-1]).sum(axis=2), 0, WAYPOINTS - 2)
-    ar = np.arange(n)[None, :]
-    c0 = cum[ar, k]
-    seglen = np.maximum(seg[ar, k], 1e-9)
-    frac = np.clip((progress - c0) / seglen, 0.0, 1.0)[..., None]
-    p0 = paths[ar, k]
-    p1 = paths[ar, k + 1]
-    xy = p0 + frac * (p1 - p0)
-    d = p1 - p0
-    heading = np.broadcast_to(np.arctan2(d[..., 1], d[..., 0]), (steps, n)).copy()
-    vel = np.zeros((steps, n, 2))
-    vel[:-1] = np.diff(xy, axis=0) / cfg.dt
-    vel[-1] = vel[-2] if steps > 1 else 0.0
-    on_cw = crossers[None, :] & (progress > hold[None, :]) & (progress < hold_end[None, :])
+    prog = np.minimum(prog, cum[:, -1])
     length = rng.uniform(0.4, 0.9, size=n).astype(np.float32)
     width = np.minimum(length, rng.uniform(0.4, 0.9, size=n)).astype(np.float32)
     height = rng.uniform(1.5, 1.95, size=n).astype(np.float32)
-    return PedestrianSim(
-        xy=xy, heading=heading, vel=vel, crosswalk=cw_of, on_crosswalk=on_cw,
-        length=length, width=width, height=height,
+    return PedestrianPlan(
+        paths=paths, seg=seg, cum=cum, speed=speed, hold=hold, hold_end=hold_end,
+        crosswalk=cw_of, prog0=prog, length=length, width=width, height=height,
     )  # fmt: skip
 
 
-def conflict_occupancy(net: RoadNetwork, peds: PedestrianSim) -> B:
-    """``[T, C]``: is a pedestrian at (or about to step onto) crosswalk conflict point ``c``.
+class PedestrianStepper:
+    """Moves all pedestrians one recorded step at a time (vectorized over pedestrians).
 
-    A conflict point (where a connector lane crosses a crosswalk's centre line) is occupied
-    while a pedestrian using that crosswalk is within half a lane width plus 1.8 m of it.
+    A crosser stops at the near kerb while its crosswalk shows no walk signal or while a
+    vehicle is on the crosswalk or less than 2 s from it (``blocked_crosswalk``); once on the
+    crosswalk it keeps going. :meth:`occupied` tells, per crosswalk conflict point of the map
+    (where a connector lane crosses a crosswalk's centre line), whether a pedestrian using that
+    crosswalk is on it within half a lane width plus 1.8 m of the point: the points vehicles
+    yield at.
     """
-    steps = peds.xy.shape[0]
-    nc = net.conflict_lane.shape[0]
-    if nc == 0 or peds.num == 0:
-        return np.zeros((steps, nc), dtype=bool)
-    # only (conflict point, pedestrian) pairs on the same crosswalk matter
-    pc, pu = np.nonzero(net.conflict_crosswalk[:, None] == peds.crosswalk[None, :])
-    if pc.size == 0:
-        return np.zeros((steps, nc), dtype=bool)
-    radius = 0.5 * net.table.width[net.conflict_lane[pc]] + 1.8  # [Q]
-    d = peds.xy[:, pu, :] - net.conflict_xy[None, pc, :]  # [T, Q, 2]
-    close = (d[..., 0] ** 2 + d[..., 1] ** 2) < radius[None, :] ** 2
-    moving = np.hypot(peds.vel[:, pu, 0], peds.vel[:, pu, 1]) > 0.2  # [T, Q]
-    hit = close & (peds.on_crosswalk[:, pu] | moving)
-    out = np.zeros((steps, nc), dtype=bool)
-    tt, qq = np.nonzero(hit)
-    out[tt, pc[qq]] = True
-    return out
+
+    def __init__(self, plan: PedestrianPlan, net: RoadNetwork, signals: SignalPlan) -> None:
+        self.plan = plan
+        self.prog = plan.prog0.copy()
+        self.total = plan.cum[:, -1]
+        self.crossers = plan.crosswalk >= 0
+        self.walk = signals.walk  # [T, W]
+        self.cw = np.where(self.crossers, plan.crosswalk, 0)
+        self.nc = int(net.conflict_lane.shape[0])
+        # only (conflict point, pedestrian) pairs on the same crosswalk matter
+        pc, pu = np.nonzero(net.conflict_crosswalk[:, None] == plan.crosswalk[None, :])
+        self.pc, self.pu = pc, pu
+        self.r2 = (0.5 * net.table.width[net.conflict_lane[pc]] + 1.8) ** 2
+        self.conflict_xy = net.conflict_xy[pc]
+
+    def positions(self) -> tuple[F64, F64]:
+        """Current positions ``[P, 2]`` and path headings ``[P]``."""
+        return self.plan.positions(self.prog)
+
+    def step(
+        self, t: int, dt: float, blocked_crosswalk: B, vehicle_on: B, pos: F64, hdg: F64
+    ) -> None:
+        """Advance by ``dt`` from recorded step ``t`` (``pos``/``hdg``: :meth:`positions`).
+
+        ``blocked_crosswalk`` ``[W + 1]``: a vehicle is on or close to crosswalk ``w``;
+        ``vehicle_on`` ``[C]``: a vehicle's body is over conflict point ``c`` (a pedestrian
+        already crossing waits in front of it instead of walking into its side).
+        """
+        p = self.plan
+        nxt = np.minimum(self.prog + p.speed * dt, self.total)
+        if self.walk.shape[1]:
+            closed = ~self.walk[t, self.cw] | blocked_crosswalk[self.cw]
+            wait = self.crossers & (self.prog <= p.hold) & (nxt > p.hold) & closed
+            if self.pc.size and vehicle_on.any():
+                rel = self.conflict_xy - pos[self.pu]
+                ahead = rel[:, 0] * np.cos(hdg[self.pu]) + rel[:, 1] * np.sin(hdg[self.pu])
+                near = (rel[:, 0] ** 2 + rel[:, 1] ** 2 < self.r2) & (ahead > 0.0)
+                stop = np.zeros(p.num, dtype=bool)
+                stop[self.pu[near & vehicle_on[self.pc]]] = True
+                wait |= stop & (self.prog > p.hold) & (self.prog < p.hold_end)
+            held = np.where(self.prog <= p.hold, np.minimum(self.prog, p.hold), self.prog)
+            nxt = np.where(wait, held, nxt)
+        self.prog = nxt
+
+    def occupied(self, pos: F64) -> B:
+        """``[C]`` conflict points with a pedestrian on them (``pos``: :meth:`positions`)."""
+        out = np.zeros(self.nc, dtype=bool)
+        if self.pc.size == 0:
+            return out
+        p = self.plan
+        pr = self.prog[self.pu]
+        d = pos[self.pu] - self.conflict_xy
+        close = d[:, 0] ** 2 + d[:, 1] ** 2 < self.r2
+        on = (pr > p.hold[self.pu]) & (pr < p.hold_end[self.pu])
+        out[self.pc[close & on]] = True
+        return out
+
+
+def pedestrian_trajectories(plan: PedestrianPlan, progress: F64, dt: float) -> PedestrianSim:
+    """Trajectories from the recorded arc positions ``progress`` ``[T, P]``."""
+    steps, n = progress.shape
+    xy, heading = plan.positions(progress)
+    vel = np.zeros((steps, n, 2))
+    if steps > 1:
+        vel[:-1] = np.diff(xy, axis=0) / dt
+        vel[-1] = vel[-2]
+    crossers = plan.crosswalk >= 0
+    on_cw = (
+        crossers[None, :] & (progress > plan.hold[None, :]) & (progress < plan.hold_end[None, :])
+    )
+    return PedestrianSim(
+        xy=xy, heading=heading, vel=vel, crosswalk=plan.crosswalk, on_crosswalk=on_cw,
+        length=plan.length, width=plan.width, height=plan.height,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
