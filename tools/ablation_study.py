@@ -291,6 +291,26 @@ def markdown(data: dict[str, Any]) -> str:
         seeds = ",".join(str(r["seed"]) for r in sel)
         lines.append(f"| {v} | {seeds} | {cells} |")
     lines.append("")
+    types = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+    lines += ["minFDE@8s by object type (mean ± std over seeds; objects in brackets):", "",
+              "| predictor | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]  # fmt: skip
+    if cv is not None:
+        cells = [
+            f"{cv['by_type_8s'][t]['min_fde']:.3f} ({cv['by_type_8s'][t]['objects']})"
+            if t in cv["by_type_8s"] else "-"
+            for t in types
+        ]  # fmt: skip
+        lines.append("| constant velocity | " + " | ".join(cells) + " |")
+    for v in VARIANTS:
+        sel = [r for r in runs if r["variant"] == v and r["radius"] == 30.0
+               and r["strategy"] == "OFF"]  # fmt: skip
+        if sel:
+            cells = [
+                _mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
+                for t in types
+            ]
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    lines.append("")
     per_seed = [r for r in runs if r["radius"] == 30.0 and r["strategy"] == "OFF"]
     if per_seed:
         lines += ["Per seed minFDE@8s (m):", "", "| seed | " + " | ".join(VARIANTS) + " |",

@@ -58,6 +58,8 @@ def test_presets_and_validation() -> None:
         SynthConfig(sensor_range=(90.0, 10.0))
     with pytest.raises(ValueError, match="dropout_probability must be a probability"):
         SynthConfig(dropout_probability=1.5)
+    with pytest.raises(ValueError, match="speed_dip_rate must be >= 0"):
+        SynthConfig(speed_dip_rate=-0.1)
     with pytest.raises(ValueError, match="min_lanes"):
         SynthConfig(min_lanes=400, max_lanes=300)
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -151,6 +151,9 @@ class SynthConfig:
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"SynthConfig.{name} must be a probability, got {p}")
+        for name in ("local_density_factor", "speed_dip_rate", "lane_change_rate", "position_noise", "heading_noise"):  # fmt: skip
+            if getattr(self, name) < 0:
+                raise ValueError(f"SynthConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.arterial_speed_mph or not self.local_speed_mph:
             raise ValueError("SynthConfig speed limit choices must not be empty")
         if self.max_tracks_to_predict < 0:
