@@ -86,11 +86,13 @@ def run_key(variant: str, radius: float, strategy: str, seed: int) -> str:
     return f"{variant}|r={radius:g}|{strategy}|seed={seed}"
 
 
-def plan(parts: list[str], seeds: list[int]) -> list[tuple[str, float, str, int]]:
+def plan(
+    parts: list[str], seeds: list[int], variants: tuple[str, ...] | list[str] = VARIANTS
+) -> list[tuple[str, float, str, int]]:
     """The (variant, radius, strategy, seed) runs of ``parts``, without duplicates, in order."""
     runs: list[tuple[str, float, str, int]] = []
     if "variants" in parts:
-        runs += [(v, 30.0, "OFF", s) for s in seeds for v in VARIANTS]
+        runs += [(v, 30.0, "OFF", s) for s in seeds for v in variants]
     if "strategy" in parts:
         runs += [("full", 10.0, st, seeds[0]) for st in STRATEGIES]
     if "radius" in parts:  # 30 m last: the variants job (run beside this one) has it already
@@ -120,6 +122,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parts", nargs="+", default=["variants", "radius", "strategy"],
                     choices=["variants", "radius", "strategy"])  # fmt: skip
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=list(VARIANTS),
+        choices=list(VARIANTS),
+        help="variants of the 'variants' part, in this order",
+    )
+    ap.add_argument(
+        "--save-predictions",
+        type=Path,
+        default=None,
+        help="write each run's held-out predictions (Parquet) into this folder",
+    )
     ap.add_argument("--out", type=Path, default=Path("docs/results_ablation.json"))
     ap.add_argument("--markdown", action="store_true", help="print the result tables")
     ap.add_argument("--only-markdown", action="store_true", help="print tables, train nothing")
@@ -137,8 +152,18 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="skip runs already finished in these result files (parallel jobs)",
     )
+    ap.add_argument(
+        "--compare",
+        type=Path,
+        default=None,
+        help="analyse the predictions saved in this folder (see --save-predictions) "
+        "by trajectory type and constant-velocity error, vehicles only; trains nothing",
+    )
     args = ap.parse_args(argv)
 
+    if args.compare is not None:
+        print(compare_predictions(args.compare, args.work / "parquet" / "heldout"))
+        return 0
     data = _load(args.out)
     if args.only_markdown:
         for extra in args.merge:
@@ -216,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         return graphs[key]
 
     overrides = json.loads(args.overrides)
-    todo = plan(args.parts, args.seeds)
+    todo = plan(args.parts, args.seeds, args.variants)
     for k, (variant, radius, strategy, seed) in enumerate(todo):
         key = run_key(variant, radius, strategy, seed)
         if key in data["runs"] or any(key in _load(f)["runs"] for f in args.skip_from):
@@ -230,7 +255,13 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         model, hist = train_for_budget(mcfg, g_tr, budget)
         train_s = time.perf_counter() - t0
-        mm = evaluate_predictions(predict_all(model, g_he, 8), scenarios, with_map=False)
+        preds = predict_all(model, g_he, 8)
+        mm = evaluate_predictions(preds, scenarios, with_map=False)
+        if args.save_predictions is not None:
+            from sparmodel.predictions import write_predictions
+
+            name = key.replace("|", "_").replace("=", "").replace("+", "")
+            write_predictions(args.save_predictions / f"{name}.parquet", preds)
         rec = {
             "variant": variant, "radius": radius, "strategy": strategy, "seed": seed,
             "train_s": train_s, "steps": len(hist.step), "epochs": hist.epochs,
@@ -245,6 +276,66 @@ def main(argv: list[str] | None = None) -> int:
     if args.markdown:
         print(markdown(data))
     return 0
+
+
+# --------------------------------------------------------------------------- analysis
+
+
+def compare_predictions(folder: Path, heldout: Path) -> str:
+    """minFDE@8s of the vehicles of every saved predictions file, split by the WOMD trajectory
+    type of the ground truth and by how far constant velocity misses (a proxy for how much the
+    object's future depends on the map and on other agents: braking, queues, turns)."""
+    from sparmodel.baselines_cv import constant_velocity_scenario
+    from sparmodel.demo import read_parquet_scenarios
+    from sparmodel.metrics import GroundTruth, TrajectoryType, object_metrics
+    from sparmodel.predictions import read_predictions
+    from womd_io.scenario import ObjectType
+
+    scenarios = read_parquet_scenarios(heldout)
+    gt, targets = GroundTruth.from_scenarios(scenarios)
+    cv = np.concatenate([constant_velocity_scenario(s) for s in scenarios])
+    cvm = object_metrics(cv, None, gt, targets)
+    key_index = {
+        (scenarios[int(gt.scene[t])].scenario_id, int(gt.object_id[t])): k
+        for k, t in enumerate(targets.tolist())
+    }
+    veh = cvm.object_type == int(ObjectType.VEHICLE)
+    cv_fde = cvm.min_fde[:, 2]
+    ttype = cvm.trajectory_type
+    groups: dict[str, Any] = {
+        "all vehicles": veh,
+        "stationary": veh & (ttype == TrajectoryType.STATIONARY),
+        "straight": veh & np.isin(ttype, [TrajectoryType.STRAIGHT, TrajectoryType.STRAIGHT_LEFT,
+                                          TrajectoryType.STRAIGHT_RIGHT]),
+        "turns": veh & np.isin(ttype, [TrajectoryType.LEFT_TURN, TrajectoryType.RIGHT_TURN,
+                                       TrajectoryType.LEFT_U_TURN, TrajectoryType.RIGHT_U_TURN]),
+        "CV err < 2 m": veh & (cv_fde < 2.0),
+        "CV err 2-10 m": veh & (cv_fde >= 2.0) & (cv_fde < 10.0),
+        "CV err >= 10 m": veh & (cv_fde >= 10.0),
+    }  # fmt: skip
+    names = list(groups)
+    lines = [
+        "| predictions | " + " | ".join(f"{n} ({int(np.sum(groups[n] & ~np.isnan(cv_fde)))})"
+                                       for n in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]  # fmt: skip
+
+    def row(label: str, fde: Any) -> str:
+        cells = []
+        for n in names:
+            sel = groups[n] & ~np.isnan(fde)
+            cells.append(f"{np.mean(fde[sel]):.3f}" if sel.any() else "-")
+        return f"| {label} | " + " | ".join(cells) + " |"
+
+    lines.append(row("constant velocity", cv_fde))
+    for f in sorted(folder.glob("*.parquet")):
+        p = read_predictions(f)
+        order = np.asarray([key_index[k] for k in p.keys()])
+        fde = np.full(len(targets), np.nan)
+        om = object_metrics(p.trajectories, p.scores, gt, targets[order])
+        fde[order] = om.min_fde[:, 2]
+        lines.append(row(f.stem, fde))
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- tables

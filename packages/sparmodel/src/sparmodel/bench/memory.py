@@ -3,8 +3,11 @@
 * CUDA: :func:`torch.cuda.max_memory_allocated` after :func:`torch.cuda.reset_peak_memory_stats`,
   in this process (the allocator's peak is per device and resettable).
 * CPU: the peak resident set size of a *separate* process per batch
-  (:mod:`sparmodel.bench.memory_probe`), because ``ru_maxrss`` is a high-water mark that never goes
-  down: measured in the benchmark process, every size would report the largest one seen so far.
+  (:mod:`sparmodel.bench.memory_probe`), because the RSS high-water mark never goes down:
+  measured in the benchmark process, every size would report the largest one seen so far. The
+  probe reads ``VmHWM`` (its own address space), not ``ru_maxrss``, which on Linux also holds
+  the RSS of the parent's address space copied at ``fork`` (it made every size report the
+  benchmark process's own RSS in a first version).
   The probe reports the peak (``ru_maxrss``), the RSS just before the first forward (interpreter,
   torch, model and batch loaded) and their difference, the forward's own working memory.
 """

@@ -1,8 +1,8 @@
 """Peak RSS of one forward pass in a fresh process (run by :func:`sparmodel.bench.memory.cpu_peak_memory`).
 
 ``python -m sparmodel.bench.memory_probe --graph BATCH.npz --model MODEL.pt [--runs 2]
-[--threads N] [--dtype fp32|bf16]`` prints one JSON line: ``peak_rss_mb`` (``ru_maxrss``, the
-process's high-water mark), ``rss_before_forward_mb`` (psutil RSS after loading the interpreter,
+[--threads N] [--dtype fp32|bf16]`` prints one JSON line: ``peak_rss_mb`` (``VmHWM``, the
+high-water mark of the probe's own address space, see :func:`peak_rss_kib`), ``rss_before_forward_mb`` (psutil RSS after loading the interpreter,
 torch, the model and the batch), ``num_agents``, ``output_shape``.
 """
 
@@ -19,6 +19,24 @@ import torch
 from sparmodel.batch import GraphBatch
 from sparmodel.bench.graphio import load_graph
 from sparmodel.bench.models import load_model_file, make_forward
+
+
+def peak_rss_kib() -> int:
+    """Peak RSS of this process's own address space in KiB.
+
+    Linux: ``VmHWM`` of ``/proc/self/status``. Not ``ru_maxrss``: the kernel folds the RSS of
+    the address space replaced by ``exec`` (a copy of the parent's, after ``fork``) into it, so a
+    probe started by a large parent would report at least the parent's RSS. Elsewhere
+    ``ru_maxrss`` (KiB on Linux, bytes on macOS).
+    """
+    try:
+        for line in open("/proc/self/status", encoding="ascii"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak // 1024) if sys.platform == "darwin" else int(peak)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             out = fwd()
             shape = list(out.trajectories.shape)
             del out
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    peak_kib = peak_rss_kib()
     print(
         json.dumps(
             {
