@@ -71,9 +71,16 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
 
 
 def test_memory_probe_subprocess(tmp_path: Path) -> None:
+    import psutil
+
     model, cfg = build_model(ModelSpec(preset="tiny"))
     mfile = save_model_file(model, cfg, tmp_path / "m.pt")
+    ballast = np.ones(160 * 2**20 // 8 * 8, dtype=np.float64)  # make this process 1.25 GiB larger
+    parent_mb = psutil.Process().memory_info().rss / 2**20
     stats = cpu_peak_memory(random_graph(5, num_agents=20, num_lanes=30), mfile, runs=1, threads=1)
+    del ballast
+    # the probe's own peak, not the parent's RSS inherited through fork (ru_maxrss would be)
+    assert stats.peak_mb < parent_mb - 300
     assert stats.kind == "cpu_peak_rss" and stats.device == "cpu"
     assert stats.peak_mb >= stats.baseline_mb > 10.0  # an interpreter with torch loaded
     assert stats.forward_mb == pytest.approx(stats.peak_mb - stats.baseline_mb)

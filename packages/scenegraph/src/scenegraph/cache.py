@@ -38,6 +38,7 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.ipc as ipc
+from womd_io.atomic import atomic_write_text
 
 from scenegraph.config import GraphConfig
 from scenegraph.graph import RELATIONS, AgentNodes, LaneNodes, Relation, SceneGraph
@@ -325,12 +326,6 @@ def _same_files(recorded: dict[str, Any], root: Path) -> str | None:
 
 
 # ---------------------------------------------------------------------------- writing
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_shard(
     graphs: Iterable[SceneGraph], path: Path, config: GraphConfig
 ) -> tuple[list[str], list[int], list[int]]:
@@ -385,7 +380,7 @@ def _build_one_shard(
         "num_agents": na,
         "num_lanes": nl,
     }
-    _atomic_write_text(path.with_suffix(".json"), json.dumps(side))
+    atomic_write_text(path.with_suffix(".json"), json.dumps(side))
     return side
 
 
@@ -446,7 +441,7 @@ def build_cache(
         "sources": [_source_fingerprint(root, s) for s in sources],
         "shards": [f"shard-{k:05d}.arrow" for k in range(len(sources))],
     }
-    _atomic_write_text(cache / MANIFEST, json.dumps(manifest, indent=1))
+    atomic_write_text(cache / MANIFEST, json.dumps(manifest, indent=1))
     todo = [
         k
         for k in range(len(sources))

@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+from womd_io.atomic import atomic_path, atomic_write_text
 
 from scenegraph.baselines import (
     DEFAULT_A2A_RADIUS,
@@ -240,7 +240,7 @@ class EdgeStats:
         writer.writeheader()
         for r in rows:
             writer.writerow({k: ("" if v is None else v) for k, v in r.items()})
-        return _atomic_write(Path(path), buf.getvalue())
+        return atomic_write_text(Path(path), buf.getvalue())
 
     def to_json_dict(self) -> dict[str, Any]:
         return {
@@ -260,7 +260,7 @@ class EdgeStats:
 
     def to_json(self, path: str | os.PathLike[str]) -> Path:
         """Write summary and per-scene counts as JSON (atomically); returns the path."""
-        return _atomic_write(Path(path), json.dumps(self.to_json_dict(), indent=1) + "\n")
+        return atomic_write_text(Path(path), json.dumps(self.to_json_dict(), indent=1) + "\n")
 
     def table(self, per_agent: bool = True) -> Table:
         """A rich table: one row per setting, mean / max edges per scene per relation."""
@@ -459,43 +459,14 @@ def _no_data(ax: Any, text: str) -> None:
     ax.set_axis_off()
 
 
-def _publish(tmp: str, path: Path) -> None:
-    """Give the temporary file the usual permissions (``mkstemp`` makes it 0600), rename it."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    os.replace(tmp, path)
-
-
 def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int) -> Path:
     """``fig.savefig`` as PNG to ``path`` atomically (temporary name, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
-        _publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 _save = save_figure
-
-
-def _atomic_write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        _publish(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def sweep_settings(

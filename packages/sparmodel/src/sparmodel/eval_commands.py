@@ -86,7 +86,7 @@ def _open_graphs(cache: Path) -> Any:
 def _emit(metrics: Any, json_out: Path | None, title: str) -> None:
     Console().print(metrics.table(title))
     if json_out is not None:
-        from sparmodel.predictions import atomic_write_text
+        from womd_io.atomic import atomic_write_text
 
         atomic_write_text(json_out, metrics.to_json())
         console.print(f"metrics written to {json_out}")

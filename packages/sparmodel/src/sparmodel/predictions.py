@@ -16,8 +16,6 @@ score         float32 mode confidence (same on every step of a mode; probabiliti
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
+from womd_io.atomic import atomic_path
 
 if TYPE_CHECKING:
     from scenegraph.graph import SceneGraph
@@ -243,14 +242,8 @@ def write_predictions(path: str | Path, preds: Predictions) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     table = predictions_to_table(preds)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-        publish_file(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
@@ -327,27 +320,3 @@ def read_predictions(path: str | Path) -> Predictions:
 def _factorize(arr: pa.Array) -> tuple[npt.NDArray[np.int64], list[str]]:
     enc = arr.dictionary_encode()
     return enc.indices.to_numpy(zero_copy_only=False).astype(np.int64), enc.dictionary.to_pylist()
-
-
-def publish_file(tmp: str | Path, path: str | Path) -> None:
-    """Give a ``mkstemp`` file (mode 0600) the usual permissions (0666 less the umask), then
-    rename it onto ``path``."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        publish_file(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path

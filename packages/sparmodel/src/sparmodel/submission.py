@@ -13,16 +13,15 @@ writes one file.
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from womd_io.atomic import atomic_write_bytes
 
-from sparmodel.predictions import STEPS_2HZ, Predictions, publish_file
+from sparmodel.predictions import STEPS_2HZ, Predictions
 from sparmodel.proto import motion_submission_pb2 as pb
 
 MAX_TRAJECTORIES = 6
@@ -205,17 +204,7 @@ def write_submission(
 ) -> Path:
     """Validate, then write the binary proto atomically (temporary name, then rename)."""
     data = build_submission(preds, header, required).SerializeToString()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        publish_file(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, data)
 
 
 def header_from_proto(sub: pb.MotionChallengeSubmission) -> SubmissionHeader:

@@ -26,7 +26,6 @@ import json
 import multiprocessing as mp
 import os
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -36,6 +35,7 @@ from typing import Any, Literal
 import crc32c
 import pyarrow.parquet as pq
 
+from womd_io.atomic import atomic_write_text
 from womd_io.codec import DecodeError, decode_scenario_columns
 from womd_io.tables import SCHEMA_VERSION, SCHEMAS, TABLE_NAMES, TableBuilder
 from womd_io.tfrecord import RecordError, iter_records
@@ -116,19 +116,6 @@ def fingerprint(path: str | os.PathLike[str], with_hash: bool = True) -> dict[st
                 crc = crc32c.crc32c(chunk, crc)
         out["crc32c"] = f"{crc:08x}"
     return out
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def load_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -368,7 +355,7 @@ def convert(
         }
         entry["converted_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         manifest["shards"][res.name] = entry
-        _atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True))
+        atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True))
 
     show = sys.stderr.isatty() if progress is None else progress
     bar = _Progress(len(todo), show)
@@ -410,7 +397,7 @@ def convert(
     finally:
         bar.close()
     manifest["updated_at"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    _atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True))
+    atomic_write_text(out / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True))
     order = {n: i for i, n in enumerate(names)}
     results.sort(key=lambda r: order.get(r.name, len(order)))
     return ConvertReport(out_dir=out, shards=results)

@@ -22,13 +22,14 @@ import gzip
 import io
 import os
 import struct
-import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Literal
 
 import crc32c as _crc32c
+
+from womd_io.atomic import atomic_path
 
 __all__ = [
     "Record",
@@ -210,28 +211,17 @@ def write_records(
     """
     if compression not in (None, "gzip"):
         raise ValueError(f"compression must be None or 'gzip', got {compression!r}")
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     n = 0
-    try:
-        with os.fdopen(fd, "wb") as raw:
-            out: io.BufferedIOBase | gzip.GzipFile
-            out = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if compression else raw  # type: ignore[assignment]
-            try:
-                for payload in payloads:
-                    out.write(encode_record(bytes(payload)))
-                    n += 1
-            finally:
-                if out is not raw:
-                    out.close()
-            raw.flush()
-            os.fsync(raw.fileno())
-        os.replace(tmp, p)
-    except BaseException:
+    with atomic_path(path) as tmp, open(tmp, "wb") as raw:
+        out: io.BufferedIOBase | gzip.GzipFile
+        out = gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) if compression else raw  # type: ignore[assignment]
         try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+            for payload in payloads:
+                out.write(encode_record(bytes(payload)))
+                n += 1
+        finally:
+            if out is not raw:
+                out.close()
+        raw.flush()
+        os.fsync(raw.fileno())
     return n

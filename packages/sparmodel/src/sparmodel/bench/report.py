@@ -227,7 +227,7 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
         (ax2, f"peak memory (GiB, {_memory_kind(result)})"),
     ):
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.set_yscale("log" if ax is ax1 else "linear")
         ax.set_xlabel("agents in the batch")
         ax.set_ylabel(ylabel)
         for axis in (ax.xaxis, ax.yaxis):
