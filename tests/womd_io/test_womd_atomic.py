@@ -4,7 +4,6 @@ import os
 import stat
 
 import pytest
-
 from womd_io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 
 
