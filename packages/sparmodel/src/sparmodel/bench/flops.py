@@ -45,6 +45,10 @@ class FlopStats:
 def count_flops(model: torch.nn.Module, batch: Any) -> tuple[int, dict[str, int]]:
     """Counted FLOPs of ``model(batch)`` on the CPU: ``(total, per top-level module)``.
 
+    ``per`` has one entry per top-level child (containers summed over their members) and
+    ``"unattributed"``, FLOPs the counter saw outside the module tree (e.g. a submodule called
+    through a scripted or functional path).
+
     ``model`` and ``batch`` are moved to the CPU copies for counting when they are elsewhere
     (the caller's objects are left untouched).
     """
@@ -54,15 +58,21 @@ def count_flops(model: torch.nn.Module, batch: Any) -> tuple[int, dict[str, int]
 
         model = copy.deepcopy(model).to("cpu")
         batch = batch.to("cpu")
-    with torch.inference_mode(), FlopCounterMode(display=False, depth=2) as fc:
+    with torch.inference_mode(), FlopCounterMode(display=False, depth=3) as fc:
         model(batch)
     total = int(fc.get_total_flops())
+    counts = {name: int(sum(ops.values())) for name, ops in fc.get_flop_counts().items()}
+    root = type(model).__name__
     per: dict[str, int] = {}
-    for name, ops in fc.get_flop_counts().items():
-        parts = name.split(".")
-        if name == "Global" or len(parts) != 2:
-            continue
-        per[parts[1]] = per.get(parts[1], 0) + int(sum(ops.values()))
+    children = sorted({n.split(".")[1] for n in counts if n.startswith(root + ".")})
+    for child in children:
+        own = f"{root}.{child}"
+        if own in counts:  # a module with its own forward
+            per[child] = counts[own]
+        else:  # a container (ModuleList / ModuleDict): sum its direct members
+            per[child] = sum(v for n, v in counts.items() if n.startswith(own + ".")
+                             and n.count(".") == 2)  # fmt: skip
+    per["unattributed"] = total - sum(per.values())
     return total, per
 
 
