@@ -9,13 +9,12 @@ Loading uses ``allow_pickle=False``, so reading a batch file can never run code.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 from scenegraph.graph import AgentNodes, LaneNodes, Relation, SceneGraph
+from womd_io.atomic import atomic_path
 
 _REL_FIELDS = ("indptr", "indices", "kind", "attr")
 
@@ -36,15 +35,8 @@ def save_graph(g: SceneGraph, path: str | Path) -> Path:
         for rf in _REL_FIELDS:
             arrays[f"rel/{name}/{rf}"] = getattr(rel, rf)
         arrays[f"rel/{name}/meta"] = np.asarray([rel.src, rel.dst], dtype=np.str_)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez(tmp, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

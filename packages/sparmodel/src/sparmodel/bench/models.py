@@ -8,12 +8,11 @@ the memory probe is ``{"config": ModelConfig JSON, "state_dict": tensors}`` writ
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from womd_io.atomic import atomic_path
 
 from sparmodel.config import ModelConfig
 from sparmodel.model import SparSceneModel
@@ -56,18 +55,10 @@ def num_parameters(model: torch.nn.Module) -> int:
 
 def save_model_file(model: SparSceneModel, config: ModelConfig, path: str | Path) -> Path:
     """Write config + weights for :func:`load_model_file` (atomic)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save({"config": config.to_json(), "state_dict": state}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def load_model_file(path: str | Path, device: torch.device | str = "cpu") -> SparSceneModel:

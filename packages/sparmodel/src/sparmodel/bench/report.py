@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
+
+from womd_io.atomic import atomic_write_bytes
 
 from sparmodel.bench.graphs import VARIANTS
 
@@ -25,21 +26,9 @@ VARIANT_TITLES = {
 }
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_json(result: dict[str, Any], path: str | Path) -> Path:
     path = Path(path)
-    _atomic_write(path, (json.dumps(result, indent=1) + "\n").encode())
+    atomic_write_bytes(path, (json.dumps(result, indent=1) + "\n").encode())
     return path
 
 
@@ -260,5 +249,5 @@ def write_all(result: dict[str, Any], out_dir: str | Path, stem: str = "bench") 
         "md": out / f"{stem}.md",
         "png": plot(result, out / f"{stem}.png"),
     }
-    _atomic_write(paths["md"], markdown_report(result, title="sparmodel bench").encode())
+    atomic_write_bytes(paths["md"], markdown_report(result, title="sparmodel bench").encode())
     return paths
