@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
 
             name = key.replace("|", "_").replace("=", "").replace("+", "")
             write_predictions(args.save_predictions / f"{name}.parquet", preds)
-        rec = {
+        rec: dict[str, Any] = {
             "variant": variant, "radius": radius, "strategy": strategy, "seed": seed,
             "train_s": train_s, "steps": len(hist.step), "epochs": hist.epochs,
             "final_loss": float(np.mean(hist.loss[-20:])), "metrics": _metrics_dict(mm),
@@ -364,11 +364,11 @@ def markdown(data: dict[str, Any]) -> str:
     lines += ["### Variants (radius 30 m, OFF), mean ± sample std over seeds", "", head,
               "|" + "---|" * (2 + 3 * len(hz))]  # fmt: skip
     if cv is not None:
-        cells = " | ".join(
+        cv_cells = " | ".join(
             f"{cv[h]['min_ade']:.3f} | {cv[h]['min_fde']:.3f} | {cv[h]['miss_rate']:.3f}"
             for h in hz
         )
-        lines.append(f"| constant velocity | - | {cells} |")
+        lines.append(f"| constant velocity | - | {cv_cells} |")
     for v in VARIANTS:
         sel = [r for r in runs if r["variant"] == v and r["radius"] == 30.0
                and r["strategy"] == "OFF"]  # fmt: skip
@@ -386,21 +386,21 @@ def markdown(data: dict[str, Any]) -> str:
     lines += ["minFDE@8s by object type (mean ± std over seeds; objects in brackets):", "",
               "| predictor | " + " | ".join(types) + " |", "|---|" + "---|" * len(types)]  # fmt: skip
     if cv is not None:
-        cells = [
+        type_cells = [
             f"{cv['by_type_8s'][t]['min_fde']:.3f} ({cv['by_type_8s'][t]['objects']})"
             if t in cv["by_type_8s"] else "-"
             for t in types
         ]  # fmt: skip
-        lines.append("| constant velocity | " + " | ".join(cells) + " |")
+        lines.append("| constant velocity | " + " | ".join(type_cells) + " |")
     for v in VARIANTS:
         sel = [r for r in runs if r["variant"] == v and r["radius"] == 30.0
                and r["strategy"] == "OFF"]  # fmt: skip
         if sel:
-            cells = [
+            type_cells = [
                 _mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
                 for t in types
             ]
-            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+            lines.append(f"| {v} | " + " | ".join(type_cells) + " |")
     lines.append("")
     per_seed = [r for r in runs if r["radius"] == 30.0 and r["strategy"] == "OFF"]
     if per_seed:

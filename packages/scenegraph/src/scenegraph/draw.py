@@ -112,7 +112,9 @@ def _view(g: SceneGraph, graphs: list[SceneGraph], k: int, margin: float, min_ha
     return np.array([centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half])
 
 
-def _draw_map(ax: Axes, scenario: Scenario) -> None:
+def draw_map(ax: Axes, scenario: Scenario) -> None:
+    """Lanes, road lines (by colour and dash), road edges, crosswalks, speed bumps, driveways and
+    stop signs of ``scenario`` onto ``ax``, in global metres."""
     from matplotlib.collections import LineCollection
 
     lanes: list[F64] = []
@@ -175,7 +177,7 @@ def _draw_panel(
 ) -> dict[str, int]:
     from matplotlib.collections import LineCollection, PolyCollection
 
-    _draw_map(ax, scenario)
+    draw_map(ax, scenario)
     e = agent_edges(g, k)
     lane_pts = lane_points_global(g)
     if e["L2A"].size:

@@ -3,8 +3,8 @@
 For an edge ``j -> i`` with edge embedding ``e_ij`` and ``H`` heads of width ``D``:
 
 * ``q_i = W_q LN(x_i)``, ``k_j = W_k LN(x_j)``, ``v_j = W_v LN(x_j)``, ``(k_e, v_e) = W_e e_ij``,
-* ``a_ij = softmax_{j in N(i)} (q_i . (k_j + k_e) / sqrt(D))`` per head (PyG's segment softmax
-  over the target-grouped CSR ``ptr``),
+* ``a_ij = softmax_{j in N(i)} (q_i . (k_j + k_e) / sqrt(D))`` per head (segment softmax over
+  the target-grouped CSR ``ptr``),
 * ``m_i = W_o sum_j a_ij (v_j + v_e)``,
 * gated update ``x_i <- x_i + g_i * (m_i - x_i)`` with ``g_i = sigmoid(W_g [x_i, m_i])``;
   a target without incoming edges keeps ``x_i`` (``g_i = 0``),
@@ -12,8 +12,24 @@ For an edge ``j -> i`` with edge embedding ``e_ij`` and ``H`` heads of width ``D
   in the paper, our addition to reach its parameter budget), again only where messages arrived:
   a node without incoming edges leaves the layer unchanged.
 
-Node projections (``W_q``, ``W_k``, ``W_v``) are applied once per node and then gathered per
-edge, so the per-edge work is only the edge projection, the dot products and the weighted sum.
+Implementation (exact rewrites of the formulas above, measured in ``docs/benchmarks.md``,
+"Optimisations applied to the model"):
+
+* node projections are applied once per node and then gathered per edge; ``[k | v]`` of the
+  sources is one GEMM (``[Ns, 2h]``) and ``[k_e | v_e]`` of the edges another (``[E, 2h]``), and
+  the gathered ``[k_j | v_j]`` is added into the edge buffer in place;
+* the query is scaled by ``1/sqrt(D)`` once per node;
+* the softmax and the sum run over the CSR ``ptr`` with :func:`torch.segment_reduce` (edges are
+  grouped by target), not an index scatter: per target the (detached) maximum is subtracted,
+  ``exp`` is taken, the un-normalised messages ``exp(l_ij) (v_j + v_e)`` are summed per segment
+  and the sum is divided by the segment's ``sum exp(l_ij)`` once per target and head;
+* without autograd (``torch.no_grad`` / ``inference_mode``) the per-edge products are formed in
+  place in buffers that are not needed afterwards, so a layer holds about three ``[E, h]``
+  tensors at a time (``[E, 2h]`` edge buffer, gathered queries).
+
+This used to be a ``torch_geometric`` ``MessagePassing`` with PyG's segment softmax; the
+rewrite is numerically equal (``tests/sparmodel/test_attention.py`` checks both a per-target
+loop and PyG's ``softmax``) and faster, and the model no longer imports ``torch_geometric``.
 """
 
 from __future__ import annotations
@@ -21,20 +37,30 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
-from torch_geometric.nn import MessagePassing
-from torch_geometric.utils import softmax
 
 
-class GatedGraphAttention(MessagePassing):
+def _cat_bias(lin_a: nn.Linear, lin_b: nn.Linear) -> torch.Tensor | None:
+    """Bias of the stacked ``[lin_a; lin_b]`` (zeros where a layer has none)."""
+    if lin_a.bias is None and lin_b.bias is None:
+        return None
+    w = lin_a.weight
+    ba = lin_a.bias if lin_a.bias is not None else w.new_zeros(lin_a.out_features)
+    bb = lin_b.bias if lin_b.bias is not None else w.new_zeros(lin_b.out_features)
+    return torch.cat([ba, bb])
+
+
+class GatedGraphAttention(nn.Module):
     """One layer of multi-head graph attention with the gated update.
 
     ``forward(x_src [Ns, h], x_dst [Nd, h], edge_index [2, E], ptr [Nd + 1], edge_emb [E, h])
-    -> [Nd, h]``; edges must be grouped by target in CSR order (``ptr`` is the CSR row pointer).
+    -> [Nd, h]``; edges must be grouped by target in CSR order (``ptr`` is the CSR row pointer,
+    ``edge_index[1][ptr[i]:ptr[i + 1]] == i``).
     """
 
     def __init__(self, hidden: int, heads: int, ffn_mult: int = 2, dropout: float = 0.0) -> None:
-        super().__init__(aggr="add", node_dim=0)
+        super().__init__()
         if hidden % heads:
             raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
         self.hidden, self.heads, self.head_dim = hidden, heads, hidden // heads
@@ -60,7 +86,7 @@ class GatedGraphAttention(MessagePassing):
                 nn.Linear(ffn_mult * hidden, hidden),
             )
 
-    def forward(  # type: ignore[override]
+    def aggregate(
         self,
         x_src: torch.Tensor,
         x_dst: torch.Tensor,
@@ -68,35 +94,53 @@ class GatedGraphAttention(MessagePassing):
         ptr: torch.Tensor,
         edge_emb: torch.Tensor,
     ) -> torch.Tensor:
-        ns, nd, e = x_src.shape[0], x_dst.shape[0], edge_index.shape[1]
-        hh, dd = self.heads, self.head_dim
-        q = self.q(self.norm_dst(x_dst)).view(nd, hh, dd)
-        xs = self.norm_src(x_src)
-        k, v = self.k(xs).view(ns, hh, dd), self.v(xs).view(ns, hh, dd)
-        ek, ev = self.edge_k(edge_emb).view(e, hh, dd), self.edge_v(edge_emb).view(e, hh, dd)
-        agg = self.propagate(
-            edge_index, q=q, k=k, v=v, ek=ek, ev=ev, csr_ptr=ptr, size=(ns, nd)
-        )  # [Nd, H, D]
-        m = self.dropout(self.out(agg.reshape(nd, self.hidden)))
+        """``sum_j a_ij (v_j + v_e)`` per target, ``[Nd, h]`` (zeros where no edge arrives)."""
+        nd, e = x_dst.shape[0], edge_index.shape[1]
+        h, hh, dd = self.hidden, self.heads, self.head_dim
+        src, dst = edge_index[0], edge_index[1]
+        in_place = not torch.is_grad_enabled()
+        q = self.q(self.norm_dst(x_dst)) * self.scale  # [Nd, h], pre-scaled
+        kv = F.linear(  # [Ns, 2h] = [k | v], one GEMM
+            self.norm_src(x_src),
+            torch.cat([self.k.weight, self.v.weight]),
+            _cat_bias(self.k, self.v),
+        )
+        ekv = F.linear(  # [E, 2h] = [k_e | v_e], one GEMM
+            edge_emb,
+            torch.cat([self.edge_k.weight, self.edge_v.weight]),
+            _cat_bias(self.edge_k, self.edge_v),
+        )
+        # in place is autograd-safe: a linear layer does not keep its output for backward
+        ekv += kv.index_select(0, src)  # [k_j + k_e | v_j + v_e]
+        kj, vj = ekv[:, :h], ekv[:, h:]
+        qd = q.index_select(0, dst)  # [E, h]
+        prod = qd.mul_(kj) if in_place else qd * kj
+        logits = prod.view(e, hh, dd).sum(-1).float()  # [E, H]; softmax in fp32 under autocast
+        # the maximum only shifts the logits (the softmax cancels it): detached, as PyG does
+        mx = torch.segment_reduce(logits.detach(), "max", offsets=ptr, axis=0)  # [Nd, H]
+        ex = (logits - mx.index_select(0, dst)).exp_()  # [E, H]
+        den = torch.segment_reduce(ex, "sum", offsets=ptr, axis=0)  # [Nd, H]
+        w = ex.to(vj.dtype).unsqueeze(-1)  # [E, H, 1]
+        v3 = vj.view(e, hh, dd)
+        msg = v3.mul_(w) if in_place else v3 * w  # [E, H, D] un-normalised messages
+        agg = torch.segment_reduce(msg.reshape(e, h), "sum", offsets=ptr, axis=0)  # [Nd, h]
+        # empty targets: den = 0 and agg = 0, so agg / tiny = 0 (PyG's add aggregation gives 0)
+        agg = agg.view(nd, hh, dd) / den.clamp_min(1e-30).unsqueeze(-1)
+        return agg.reshape(nd, h)
+
+    def forward(
+        self,
+        x_src: torch.Tensor,
+        x_dst: torch.Tensor,
+        edge_index: torch.Tensor,
+        ptr: torch.Tensor,
+        edge_emb: torch.Tensor,
+    ) -> torch.Tensor:
+        agg = self.aggregate(x_src, x_dst, edge_index, ptr, edge_emb)
+        m = self.dropout(self.out(agg))
         has_in = (ptr[1:] > ptr[:-1]).unsqueeze(-1).to(m.dtype)
         g = torch.sigmoid(self.gate(torch.cat([x_dst, m], dim=-1))) * has_in
         x = x_dst + g * (m - x_dst)
         if self.ffn is not None:
             x = x + self.ffn(x) * has_in
         return x
-
-    def message(  # type: ignore[override]
-        self,
-        q_i: torch.Tensor,
-        k_j: torch.Tensor,
-        v_j: torch.Tensor,
-        ek: torch.Tensor,
-        ev: torch.Tensor,
-        index: torch.Tensor,
-        csr_ptr: torch.Tensor,
-        size_i: int | None,
-    ) -> torch.Tensor:
-        logits = (q_i * (k_j + ek)).sum(-1) * self.scale  # [E, H]
-        # softmax in float32 even under autocast; ``csr_ptr`` selects PyG's segment path
-        alpha = softmax(logits.float(), index, ptr=csr_ptr, num_nodes=size_i).to(v_j.dtype)
-        return (v_j + ev) * alpha.unsqueeze(-1)

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from womd_io.atomic import atomic_write_text
 
 from sparmodel import report as rep
 
@@ -692,7 +693,7 @@ def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = T
                                                       "budget": asdict(budget)},
             include_rng=False,
         )  # fmt: skip
-        rep.atomic_write_text(cfg.out / "model" / "history.json", json.dumps(hist.to_dict()))
+        atomic_write_text(cfg.out / "model" / "history.json", json.dumps(hist.to_dict()))
         stages.finish(
             "train", f"{len(hist.step)} steps, {hist.epochs:.1f} epochs, "
             f"final loss {hist.loss[-1]:.3f}" if hist.loss else "no steps",

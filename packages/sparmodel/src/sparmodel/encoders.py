@@ -128,14 +128,22 @@ class EdgeEncoder(nn.Module):
     def forward(self, attr: torch.Tensor, relation: int, kind: torch.Tensor) -> torch.Tensor:
         code = relation * NUM_EDGE_KINDS + kind.clamp(0, NUM_EDGE_KINDS - 1)
         # first layer of the MLP on [geometry, type embedding], computed without materialising
-        # the [E, 4 + h] concatenation: W [g; t] = W_g g + (W_t t), and W_t t is evaluated once
-        # per type code (25 rows) and gathered, instead of once per edge
+        # the [E, 4 + h] concatenation: W [g; t] + b = W_g g + (W_t t + b), and W_t t + b is
+        # evaluated once per type code (25 rows) and gathered, instead of once per edge; the
+        # input scale is folded into W_g ([h, 4]) and the geometry term is accumulated into the
+        # gathered rows in place (one [E, h] buffer)
         first = self.mlp[0]
         assert isinstance(first, nn.Linear)
-        w_geo, w_type = first.weight[:, :4], first.weight[:, 4:]
-        type_term = F.linear(self.type_embedding.weight, w_type)  # [codes, h]
-        x = F.linear(attr * self.inv_scale, w_geo, first.bias) + type_term[code]
-        return self.norm(self.mlp[1:](x))
+        w_geo = first.weight[:, :4] * self.inv_scale  # [h, 4]
+        table = F.linear(self.type_embedding.weight, first.weight[:, 4:], first.bias)  # [25, h]
+        x = table.index_select(0, code)  # [E, h]
+        if torch.is_autocast_enabled(x.device.type):
+            x = torch.addmm(x, attr, w_geo.t())  # autocast casts the operands
+        else:
+            x = x.addmm_(attr, w_geo.t())  # index_select keeps nothing for backward
+        norm, rest = self.mlp[1], self.mlp[3:]  # mlp = Linear, LayerNorm, ReLU, ...
+        # ReLU in place on the LayerNorm output (layer_norm's backward does not read its output)
+        return self.norm(rest(torch.relu_(norm(x))))
 
     def forward_concat(self, attr: torch.Tensor, relation: int, kind: torch.Tensor) -> torch.Tensor:
         """Reference implementation of :meth:`forward` (explicit concatenation)."""

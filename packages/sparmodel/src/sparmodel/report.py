@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,7 +27,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
-from womd_io.scenario import MapFeatureKind, ObjectType
+from scenegraph.draw import draw_map
+from womd_io.atomic import atomic_path, atomic_write_text
+from womd_io.scenario import ObjectType
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -52,30 +52,7 @@ TYPE_COLORS = {
 }
 
 
-# --------------------------------------------------------------------------- atomic files
-
-
-def _file_mode() -> int:
-    """``0o666`` less the process umask: what ``open()`` would give (mkstemp gives 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+# --------------------------------------------------------------------------- figures
 
 
 def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
@@ -83,16 +60,9 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=dpi, format="png", bbox_inches="tight")
     finally:
         plt.close(fig)
     return path
@@ -298,42 +268,6 @@ def plot_training_curve(
 
 
 # --------------------------------------------------------------------------- scene pictures
-
-
-def draw_map(ax: Axes, scenario: Scenario) -> None:
-    """Lanes (grey centre lines), road lines, road edges, crosswalks and stop signs, global m."""
-    from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import Polygon
-
-    lanes, lines, edges, polys = [], [], [], []
-    stops = []
-    for f in scenario.map_features:
-        xy = f.points[:, :2]
-        if f.kind == MapFeatureKind.LANE and len(xy) > 1:
-            lanes.append(xy)
-        elif f.kind == MapFeatureKind.ROAD_LINE and len(xy) > 1:
-            lines.append(xy)
-        elif f.kind == MapFeatureKind.ROAD_EDGE and len(xy) > 1:
-            edges.append(xy)
-        elif f.kind in (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP) and len(xy) > 2:
-            polys.append(Polygon(xy, closed=True))
-        elif f.kind == MapFeatureKind.STOP_SIGN and len(xy):
-            stops.append(xy[0])
-    if polys:
-        ax.add_collection(
-            PatchCollection(polys, facecolor="#fde0dd", edgecolor="#fa9fb5", lw=0.5, zorder=0)
-        )
-    if lanes:
-        ax.add_collection(LineCollection(lanes, colors="#bdbdbd", linewidths=0.6, zorder=1))
-    if lines:
-        ax.add_collection(
-            LineCollection(lines, colors="#e0c060", linewidths=0.5, linestyles="--", zorder=1)
-        )
-    if edges:
-        ax.add_collection(LineCollection(edges, colors="#404040", linewidths=0.9, zorder=1))
-    if stops:
-        st = np.asarray(stops)
-        ax.scatter(st[:, 0], st[:, 1], marker="8", s=30, color="#cb181d", zorder=2)
 
 
 def _track_rows(scenario: Scenario, object_ids: npt.ArrayLike) -> npt.NDArray[np.int64]:
