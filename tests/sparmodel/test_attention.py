@@ -65,3 +65,93 @@ def test_edge_encoder_fast_path_equals_concatenation():
     attr = torch.randn(50, 4) * torch.tensor([30.0, 30.0, 1.0, 1.0])
     kind = torch.randint(0, 5, (50,))
     torch.testing.assert_close(enc(attr, 1, kind), enc.forward_concat(attr, 1, kind))
+
+
+def _csr_graph(ns: int, nd: int, e: int, seed: int):
+    """Random target-grouped CSR edges; the first and the last target get no incoming edge."""
+    g = torch.Generator().manual_seed(seed)
+    dst = torch.sort(torch.randint(1, nd - 1, (e,), generator=g)).values
+    src = torch.randint(0, ns, (e,), generator=g)
+    ptr = torch.zeros(nd + 1, dtype=torch.long)
+    ptr[1:] = torch.cumsum(torch.bincount(dst, minlength=nd), 0)
+    return torch.stack([src, dst]), ptr
+
+
+def test_gradients_match_reference():
+    torch.manual_seed(1)
+    hidden, heads = 8, 2
+    layer = GatedGraphAttention(hidden, heads, ffn_mult=1).double()
+    xs = torch.randn(6, hidden, dtype=torch.float64, requires_grad=True)
+    xd = torch.randn(5, hidden, dtype=torch.float64, requires_grad=True)
+    ei, ptr = _csr_graph(6, 5, 14, seed=3)
+    emb = torch.randn(14, hidden, dtype=torch.float64, requires_grad=True)
+
+    def grads(fn):
+        layer.zero_grad()
+        for t in (xs, xd, emb):
+            t.grad = None
+        (fn() * torch.linspace(-1, 1, hidden, dtype=torch.float64)).sum().backward()
+        return {n: p.grad.clone() for n, p in layer.named_parameters()}, [
+            t.grad.clone() for t in (xs, xd, emb)
+        ]
+
+    got_p, got_x = grads(lambda: layer(xs, xd, ei, ptr, emb))
+    want_p, want_x = grads(lambda: _reference(layer, xs, xd, ei, emb))
+    assert got_p.keys() == want_p.keys()
+    for n in want_p:
+        torch.testing.assert_close(
+            got_p[n], want_p[n], rtol=1e-9, atol=1e-12, msg=lambda m, n=n: f"{n}: {m}"
+        )
+    for g, w in zip(got_x, want_x, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-12)
+
+
+def test_matches_pyg_segment_softmax_on_a_larger_graph():
+    """The CSR segment softmax and sum equal PyG's ``softmax`` + index scatter (the previous
+    implementation) on a graph with many edges per target and large logits."""
+    from torch_geometric.utils import softmax as pyg_softmax
+
+    torch.manual_seed(2)
+    hidden, heads = 32, 4
+    layer = GatedGraphAttention(hidden, heads, ffn_mult=0)
+    xs, xd = torch.randn(40, hidden) * 3, torch.randn(30, hidden) * 3
+    ei, ptr = _csr_graph(40, 30, 600, seed=4)
+    emb = torch.randn(600, hidden)
+    with torch.no_grad():
+        got = layer.aggregate(xs, xd, ei, ptr, emb)
+        h, d = heads, hidden // heads
+        q = layer.q(layer.norm_dst(xd)).view(-1, h, d)
+        ns = layer.norm_src(xs)
+        k = (layer.k(ns)[ei[0]] + layer.edge_k(emb)).view(-1, h, d)
+        v = (layer.v(ns)[ei[0]] + layer.edge_v(emb)).view(-1, h, d)
+        alpha = pyg_softmax((q[ei[1]] * k).sum(-1) / d**0.5, ei[1], ptr=ptr, num_nodes=30)
+        want = torch.zeros(30, h, d).index_add_(0, ei[1], v * alpha.unsqueeze(-1))
+        # inference mode takes the in-place branch; both must agree
+        with torch.inference_mode():
+            got_inf = layer.aggregate(xs, xd, ei, ptr, emb)
+    torch.testing.assert_close(got, want.reshape(30, hidden), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got_inf, got, rtol=0, atol=0)
+    empty = ptr[1:] == ptr[:-1]
+    assert bool(empty.any())
+    assert float(got[empty].abs().max()) == 0.0
+
+
+def test_edge_encoder_gradients_equal_concatenation():
+    from sparmodel.config import ModelConfig
+    from sparmodel.encoders import EdgeEncoder
+
+    torch.manual_seed(0)
+    # float64: the two forms are equal in exact arithmetic; in float32 the weight gradients
+    # (sums over edges with cancellation) differ by ~1e-3 relative
+    enc = EdgeEncoder(ModelConfig.preset("tiny")).double()
+    attr = (torch.randn(40, 4) * torch.tensor([30.0, 30.0, 1.0, 1.0])).double()
+    kind = torch.randint(0, 5, (40,))
+    out = {}
+    for name, fn in (("fast", enc.forward), ("concat", enc.forward_concat)):
+        enc.zero_grad()
+        fn(attr, 2, kind).square().sum().backward()
+        out[name] = {n: p.grad.clone() for n, p in enc.named_parameters()}
+    for n, g in out["concat"].items():
+        torch.testing.assert_close(
+            out["fast"][n], g, rtol=1e-9, atol=1e-12, msg=lambda m, n=n: f"{n}: {m}"
+        )

@@ -16,16 +16,17 @@ Implementation (exact rewrites of the formulas above, measured in ``docs/benchma
 "Optimisations applied to the model"):
 
 * node projections are applied once per node and then gathered per edge; ``[k | v]`` of the
-  sources is one GEMM (``[Ns, 2h]``) and ``[k_e | v_e]`` of the edges another (``[E, 2h]``), and
-  the gathered ``[k_j | v_j]`` is added into the edge buffer in place;
+  sources is one GEMM (``[Ns, 2h]``) and ``[k_e | v_e]`` of the edges another (``[E, 2h]``,
+  without bias: the edge biases are added to the node biases, since only ``v_j + v_e`` is
+  used), and the gathered ``[k_j | v_j]`` is added into the edge buffer in place;
 * the query is scaled by ``1/sqrt(D)`` once per node;
 * the softmax and the sum run over the CSR ``ptr`` with :func:`torch.segment_reduce` (edges are
   grouped by target), not an index scatter: per target the (detached) maximum is subtracted,
   ``exp`` is taken, the un-normalised messages ``exp(l_ij) (v_j + v_e)`` are summed per segment
   and the sum is divided by the segment's ``sum exp(l_ij)`` once per target and head;
-* without autograd (``torch.no_grad`` / ``inference_mode``) the per-edge products are formed in
-  place in buffers that are not needed afterwards, so a layer holds about three ``[E, h]``
-  tensors at a time (``[E, 2h]`` edge buffer, gathered queries).
+* without autograd (``torch.no_grad`` / ``inference_mode``) the query-key product is formed in
+  place in the gathered queries; with autograd every op is out of place where backward needs
+  the input, so training gets the same gradients as the formulas above.
 
 This used to be a ``torch_geometric`` ``MessagePassing`` with PyG's segment softmax; the
 rewrite is numerically equal (``tests/sparmodel/test_attention.py`` checks both a per-target
@@ -100,30 +101,33 @@ class GatedGraphAttention(nn.Module):
         src, dst = edge_index[0], edge_index[1]
         in_place = not torch.is_grad_enabled()
         q = self.q(self.norm_dst(x_dst)) * self.scale  # [Nd, h], pre-scaled
-        kv = F.linear(  # [Ns, 2h] = [k | v], one GEMM
-            self.norm_src(x_src),
-            torch.cat([self.k.weight, self.v.weight]),
-            _cat_bias(self.k, self.v),
+        # biases of the node and the edge projections are summed once per node (k_j + k_e needs
+        # only their sum); the edge GEMM then has no bias to broadcast into its [E, 2h] output
+        b_kv, b_ekv = _cat_bias(self.k, self.v), _cat_bias(self.edge_k, self.edge_v)
+        if b_kv is not None and b_ekv is not None:
+            b_kv = b_kv + b_ekv
+        elif b_ekv is not None:
+            b_kv = b_ekv
+        kv = F.linear(  # [Ns, 2h] = [k | v] (+ edge biases), one GEMM
+            self.norm_src(x_src), torch.cat([self.k.weight, self.v.weight]), b_kv
         )
-        ekv = F.linear(  # [E, 2h] = [k_e | v_e], one GEMM
-            edge_emb,
-            torch.cat([self.edge_k.weight, self.edge_v.weight]),
-            _cat_bias(self.edge_k, self.edge_v),
-        )
+        ekv = F.linear(edge_emb, torch.cat([self.edge_k.weight, self.edge_v.weight]))  # [E, 2h]
         # in place is autograd-safe: a linear layer does not keep its output for backward
         ekv += kv.index_select(0, src)  # [k_j + k_e | v_j + v_e]
         kj, vj = ekv[:, :h], ekv[:, h:]
         qd = q.index_select(0, dst)  # [E, h]
         prod = qd.mul_(kj) if in_place else qd * kj
-        logits = prod.view(e, hh, dd).sum(-1).float()  # [E, H]; softmax in fp32 under autocast
+        logits = prod.view(e, hh, dd).sum(-1)  # [E, H]
+        if logits.dtype in (torch.float16, torch.bfloat16):
+            logits = logits.float()  # the softmax runs in fp32 under autocast
         # the maximum only shifts the logits (the softmax cancels it): detached, as PyG does
         mx = torch.segment_reduce(logits.detach(), "max", offsets=ptr, axis=0)  # [Nd, H]
         ex = (logits - mx.index_select(0, dst)).exp_()  # [E, H]
         den = torch.segment_reduce(ex, "sum", offsets=ptr, axis=0)  # [Nd, H]
         w = ex.to(vj.dtype).unsqueeze(-1)  # [E, H, 1]
-        v3 = vj.view(e, hh, dd)
-        msg = v3.mul_(w) if in_place else v3 * w  # [E, H, D] un-normalised messages
-        agg = torch.segment_reduce(msg.reshape(e, h), "sum", offsets=ptr, axis=0)  # [Nd, h]
+        # a new contiguous tensor: segment_reduce would copy a strided view of ekv anyway
+        msg = vj.view(e, hh, dd) * w  # [E, H, D] un-normalised messages
+        agg = torch.segment_reduce(msg.view(e, h), "sum", offsets=ptr, axis=0)  # [Nd, h]
         # empty targets: den = 0 and agg = 0, so agg / tiny = 0 (PyG's add aggregation gives 0)
         agg = agg.view(nd, hh, dd) / den.clamp_min(1e-30).unsqueeze(-1)
         return agg.reshape(nd, h)
