@@ -134,7 +134,12 @@ class GraphBatch:
         _check(ln.points.ndim == 3 and ln.points.shape[0] == nl, "lanes.points", g)
 
         def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
-            return torch.from_numpy(np.ascontiguousarray(x)).to(dtype)
+            x = np.ascontiguousarray(x)
+            if not x.flags.writeable:
+                # Cache arrays are read-only memory maps: a tensor must not alias them, since an
+                # in-place op on it would write to (or fault on) the mapped file.
+                x = x.copy()
+            return torch.from_numpy(x).to(dtype)
 
         edges: dict[str, EdgeSet] = {}
         sizes = {"agent": na, "lane": nl}
