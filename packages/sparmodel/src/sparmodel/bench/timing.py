@@ -67,6 +67,21 @@ class LatencyStats:
         )
 
 
+def _time_one_call(fn: Callable[[], object], cuda: bool) -> float:
+    """Milliseconds of one call: CUDA events (synchronised) on GPU, ``perf_counter`` on CPU."""
+    if cuda:
+        start = torch.cuda.Event(enable_timing=True)
+        end = torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        return float(start.elapsed_time(end))
+    t0 = time.perf_counter()
+    fn()
+    return (time.perf_counter() - t0) * 1e3
+
+
 def time_callable(
     fn: Callable[[], Any],
     device: torch.device | str,
@@ -95,18 +110,7 @@ def time_callable(
         spent = 0.0
         floor = min(min_runs, runs)
         for i in range(runs):
-            if cuda:
-                start = torch.cuda.Event(enable_timing=True)
-                end = torch.cuda.Event(enable_timing=True)
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                ms = float(start.elapsed_time(end))
-            else:
-                t0 = time.perf_counter()
-                fn()
-                ms = (time.perf_counter() - t0) * 1e3
+            ms = _time_one_call(fn, cuda)
             times.append(ms)
             spent += ms / 1e3
             if budget_s is not None and spent >= budget_s and i + 1 >= floor:
@@ -188,18 +192,7 @@ def time_interleaved(
         while active:
             for k in list(active):
                 fn = fns[k]
-                if cuda:
-                    start = torch.cuda.Event(enable_timing=True)
-                    end = torch.cuda.Event(enable_timing=True)
-                    start.record()
-                    fn()
-                    end.record()
-                    end.synchronize()
-                    ms = float(start.elapsed_time(end))
-                else:
-                    t0 = time.perf_counter()
-                    fn()
-                    ms = (time.perf_counter() - t0) * 1e3
+                ms = _time_one_call(fn, cuda)
                 times[k].append(ms)
                 spent[k] += ms / 1e3
                 n = len(times[k])
