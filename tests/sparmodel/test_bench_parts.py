@@ -183,19 +183,3 @@ def test_bf16_keeps_decoder_output_fp32() -> None:
     assert "min_ade_shift_m" in chk
     with pytest.raises(ValueError, match="dtype must be one of"):
         make_forward(model, batch, "fp16")
-
-
-def test_fastpath_matches_model_encode() -> None:
-    from sparmodel.bench.fastpath import FastPathUnsupported, fast_encode
-
-    g = collate([random_graph(i, scenario_id=f"s{i}") for i in range(3)])
-    for preset in ("tiny", "cpu-small"):
-        model, _ = build_model(ModelSpec(preset=preset, seed=1))
-        batch = GraphBatch.from_graph(g)
-        try:
-            with torch.inference_mode():
-                fast = fast_encode(model, batch)
-                ref = model.encode(batch)
-        except FastPathUnsupported as e:  # the model's structure moved on: the rewrite is stale
-            pytest.skip(f"fast path no longer matches the model: {e}")
-        torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)

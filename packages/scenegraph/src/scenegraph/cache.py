@@ -226,24 +226,13 @@ class Source:
 def _read_tfrecord(path: Path) -> Iterator[Any]:
     import womd_io
 
-    reader = getattr(womd_io, "read_tfrecord_scenarios", None)
-    if reader is not None:
-        yield from reader(path)
-        return
-    from womd_io.codec import decode_scenario
-    from womd_io.tfrecord import iter_records
-
-    for rec in iter_records(path):
-        yield decode_scenario(rec.payload)
+    yield from womd_io.read_tfrecord_scenarios(path)
 
 
 def _read_parquet(path: Path) -> Iterator[Any]:
     import womd_io
 
-    reader = getattr(womd_io, "read_scenarios", None)
-    if reader is None:
-        raise CacheError("womd_io.read_scenarios is not available: cannot read Parquet input")
-    yield from reader(path)
+    yield from womd_io.read_scenarios(path)
 
 
 _TFRECORD_RE = re.compile(r"\.tfrecords?(-\d+-of-\d+)?(\.gz)?$|tfrecord-\d+-of-\d+$")

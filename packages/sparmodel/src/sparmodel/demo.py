@@ -584,13 +584,7 @@ def read_parquet_scenarios(path: Path) -> list[Scenario]:
 def _read_tfrecord(path: Path) -> list[Scenario]:
     import womd_io
 
-    reader = getattr(womd_io, "read_tfrecord_scenarios", None)
-    if reader is not None:
-        return list(reader(path))
-    from womd_io.codec import decode_scenario
-    from womd_io.tfrecord import iter_records
-
-    return [decode_scenario(r.payload) for r in iter_records(path)]
+    return list(womd_io.read_tfrecord_scenarios(path))
 
 
 def predict_all(model: torch.nn.Module, graphs: Sequence[SceneGraph], batch: int) -> Predictions:

@@ -56,15 +56,7 @@ def read_scenarios_any(path: str | Path) -> Iterator[Scenario]:
     if not path.exists():
         raise FileNotFoundError(f"ground truth {path} does not exist")
     if path.is_file() and ".tfrecord" in path.name:
-        reader = getattr(womd_io, "read_tfrecord_scenarios", None)
-        if reader is not None:
-            yield from reader(path)
-            return
-        from womd_io.codec import decode_scenario
-        from womd_io.tfrecord import iter_records
-
-        for rec in iter_records(path):
-            yield decode_scenario(rec.payload)
+        yield from womd_io.read_tfrecord_scenarios(path)
         return
     yield from womd_io.read_scenarios(path)
 
