@@ -56,6 +56,8 @@ def test_result_keys_and_rows(bench_result: tuple[dict, Path]) -> None:
     result, _ = bench_result
     assert set(result) == TOP_KEYS
     assert result["schema"] == "sparmodel.bench/1"
+    # the CPU default: cache blocking with the CSR attention kernels
+    assert result["machine"]["blocking"] == {"edges": 4096, "rows": 512, "csr": True}
     assert [r["scenes"] for r in result["rows"]] == [1, 2]
     assert result["scenes"]["num_scenes"] == 3
     assert result["scenes"]["parquet_dir"] is not None  # went through womd_io.convert
@@ -185,6 +187,8 @@ def test_options_validation(tmp_path: Path) -> None:
         BenchOptions(out_dir=str(tmp_path), source=src, variants=("dense",))
     with pytest.raises(ValueError, match="dtype must be"):
         BenchOptions(out_dir=str(tmp_path), source=src, dtype="fp16")
+    with pytest.raises(ValueError, match="blocking must be 'auto' or one of"):
+        BenchOptions(out_dir=str(tmp_path), source=src, blocking="l2")
     with pytest.raises(ValueError, match="needs path="):
         SceneSource(kind="cache")
     with pytest.raises(FileNotFoundError, match="no such graph cache"):

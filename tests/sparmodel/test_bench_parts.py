@@ -86,6 +86,10 @@ def test_memory_probe_subprocess(tmp_path: Path) -> None:
     assert stats.forward_mb == pytest.approx(stats.peak_mb - stats.baseline_mb)
     with pytest.raises(FileNotFoundError, match="batch file .*missing.npz does not exist"):
         cpu_peak_memory(tmp_path / "missing.npz", mfile, runs=1, threads=1)
+    unblocked = cpu_peak_memory(
+        random_graph(5, num_agents=20, num_lanes=30), mfile, runs=1, threads=1, blocking="none"
+    )
+    assert unblocked.peak_mb >= unblocked.baseline_mb > 10.0
 
 
 def test_select_scenes_matches_targets() -> None:

@@ -24,6 +24,8 @@ Implementation (exact rewrites of the formulas above, measured in ``docs/benchma
   grouped by target), not an index scatter: per target the (detached) maximum is subtracted,
   ``exp`` is taken, the un-normalised messages ``exp(l_ij) (v_j + v_e)`` are summed per segment
   and the sum is divided by the segment's ``sum exp(l_ij)`` once per target and head;
+* on a CPU the per-edge work runs in blocks of targets that keep its temporaries in cache
+  (:mod:`sparmodel.blocking`; ``blocks=`` of :meth:`GatedGraphAttention.forward`);
 * without autograd (``torch.no_grad`` / ``inference_mode``) the query-key product is formed in
   place in the gathered queries; with autograd every op is out of place where backward needs
   the input, so training gets the same gradients as the formulas above.
@@ -36,10 +38,13 @@ loop and PyG's ``softmax``) and faster, and the model no longer imports ``torch_
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from sparmodel.blocking import HeadCSR, TargetBlocks, target_blocks
 
 
 def _cat_bias(lin_a: nn.Linear, lin_b: nn.Linear) -> torch.Tensor | None:
@@ -57,7 +62,9 @@ class GatedGraphAttention(nn.Module):
 
     ``forward(x_src [Ns, h], x_dst [Nd, h], edge_index [2, E], ptr [Nd + 1], edge_emb [E, h])
     -> [Nd, h]``; edges must be grouped by target in CSR order (``ptr`` is the CSR row pointer,
-    ``edge_index[1][ptr[i]:ptr[i + 1]] == i``).
+    ``edge_index[1][ptr[i]:ptr[i + 1]] == i``). ``blocks`` (optional, a
+    :class:`~sparmodel.blocking.TargetBlocks` of the same ``ptr``) only changes how the work is
+    scheduled, not the result.
     """
 
     def __init__(self, hidden: int, heads: int, ffn_mult: int = 2, dropout: float = 0.0) -> None:
@@ -94,12 +101,16 @@ class GatedGraphAttention(nn.Module):
         edge_index: torch.Tensor,
         ptr: torch.Tensor,
         edge_emb: torch.Tensor,
+        blocks: TargetBlocks | None = None,
     ) -> torch.Tensor:
-        """``sum_j a_ij (v_j + v_e)`` per target, ``[Nd, h]`` (zeros where no edge arrives)."""
-        nd, e = x_dst.shape[0], edge_index.shape[1]
-        h, hh, dd = self.hidden, self.heads, self.head_dim
-        src, dst = edge_index[0], edge_index[1]
-        in_place = not torch.is_grad_enabled()
+        """``sum_j a_ij (v_j + v_e)`` per target, ``[Nd, h]`` (zeros where no edge arrives).
+
+        ``blocks`` (:func:`sparmodel.blocking.target_blocks` of this ``ptr``) runs the per-edge
+        work block by block so its temporaries stay in cache; ``None`` is one block.
+        """
+        src = edge_index[0]
+        if blocks is None:
+            blocks = target_blocks(ptr, edge_index[1], None)
         q = self.q(self.norm_dst(x_dst)) * self.scale  # [Nd, h], pre-scaled
         # biases of the node and the edge projections are summed once per node (k_j + k_e needs
         # only their sum); the edge GEMM then has no bias to broadcast into its [E, 2h] output
@@ -111,9 +122,66 @@ class GatedGraphAttention(nn.Module):
         kv = F.linear(  # [Ns, 2h] = [k | v] (+ edge biases), one GEMM
             self.norm_src(x_src), torch.cat([self.k.weight, self.v.weight]), b_kv
         )
-        ekv = F.linear(edge_emb, torch.cat([self.edge_k.weight, self.edge_v.weight]))  # [E, 2h]
-        # in place is autograd-safe: a linear layer does not keep its output for backward
-        ekv += kv.index_select(0, src)  # [k_j + k_e | v_j + v_e]
+        w_ekv = torch.cat([self.edge_k.weight, self.edge_v.weight])  # [2h, h]
+        use_csr = (
+            blocks.head_csr is not None
+            and blocks.heads == self.heads
+            and not torch.is_grad_enabled()
+            and q.dtype in (torch.float32, torch.float64)
+            and q.device.type == "cpu"
+        )
+        parts = []
+        with warnings.catch_warnings():
+            # torch.sparse CSR says once per process that it is in beta
+            warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
+            for b, (t0, t1, e0, e1, local_ptr) in enumerate(blocks.spans()):
+                ekv = F.linear(edge_emb[e0:e1], w_ekv)  # [Eb, 2h]
+                # in place is autograd-safe: a linear layer does not keep its output
+                ekv += kv.index_select(0, src[e0:e1])  # [k_j + k_e | v_j + v_e]
+                if use_csr:
+                    assert blocks.head_csr is not None
+                    parts.append(self._attend_csr(q[t0:t1], ekv, blocks.head_csr[b]))
+                else:
+                    parts.append(
+                        self._attend_segments(q[t0:t1], ekv, blocks.local_dst[e0:e1], local_ptr)
+                    )
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    def _attend_csr(self, q: torch.Tensor, ekv: torch.Tensor, csr: HeadCSR) -> torch.Tensor:
+        """One block on CSR kernels (no autograd): ``q`` ``[Nb, h]`` pre-scaled, ``ekv``
+        ``[Eb, 2h]`` -> ``[Nb, h]``; the same values as :meth:`_attend_segments`.
+
+        Logits are one sampled product (``q`` per (target, head) row against the key rows of
+        ``ekv`` viewed as ``[Eb * 2H, D]``), the softmax runs over the CSR rows, and the
+        weighted sum of values is one sparse-dense product with the value rows.
+        """
+        nd, hh, dd = q.shape[0], self.heads, self.head_dim
+        rows = ekv.view(-1, dd)  # [Eb * 2H, D]
+        shape = (csr.num_rows, csr.num_cols)
+        pattern = torch.sparse_csr_tensor(
+            csr.crow, csr.col_k, q.new_zeros(csr.col_k.shape[0]), shape, check_invariants=False
+        )
+        q_heads = q.view(nd, hh, dd).transpose(0, 1).reshape(hh * nd, dd)  # (head, target) rows
+        # beta=0 still reads the pattern's values (0 * NaN = NaN), hence zeros above
+        logits = torch.sparse.sampled_addmm(pattern, q_heads, rows.t(), beta=0.0).values()
+        # empty rows get max = -inf and den = 0; no entry reads them and their sum below is 0
+        mx = torch.segment_reduce(logits, "max", offsets=csr.offsets, axis=0)  # [H * Nb]
+        ex = (logits - mx.index_select(0, csr.row)).exp_()  # [H * Eb]
+        den = torch.segment_reduce(ex, "sum", offsets=csr.offsets, axis=0)
+        weights = torch.sparse_csr_tensor(csr.crow, csr.col_v, ex, shape, check_invariants=False)
+        agg = torch.sparse.mm(weights, rows)  # [H * Nb, D]
+        agg /= den.clamp_min(1e-30).unsqueeze(-1)
+        return agg.view(hh, nd, dd).transpose(0, 1).reshape(nd, hh * dd)
+
+    def _attend_segments(
+        self, q: torch.Tensor, ekv: torch.Tensor, dst: torch.Tensor, ptr: torch.Tensor
+    ) -> torch.Tensor:
+        """One block by gathers and segment reductions (autograd-safe): ``q`` ``[Nb, h]``
+        (the block's targets, pre-scaled), ``ekv`` ``[Eb, 2h]`` (``[k_j + k_e | v_j + v_e]``),
+        ``dst`` ``[Eb]`` (target within the block), ``ptr`` ``[Nb + 1]`` (from 0) -> ``[Nb, h]``."""
+        nd, e = q.shape[0], ekv.shape[0]
+        h, hh, dd = self.hidden, self.heads, self.head_dim
+        in_place = not torch.is_grad_enabled()
         kj, vj = ekv[:, :h], ekv[:, h:]
         qd = q.index_select(0, dst)  # [E, h]
         prod = qd.mul_(kj) if in_place else qd * kj
@@ -139,8 +207,9 @@ class GatedGraphAttention(nn.Module):
         edge_index: torch.Tensor,
         ptr: torch.Tensor,
         edge_emb: torch.Tensor,
+        blocks: TargetBlocks | None = None,
     ) -> torch.Tensor:
-        agg = self.aggregate(x_src, x_dst, edge_index, ptr, edge_emb)
+        agg = self.aggregate(x_src, x_dst, edge_index, ptr, edge_emb, blocks)
         m = self.dropout(self.out(agg))
         has_in = (ptr[1:] > ptr[:-1]).unsqueeze(-1).to(m.dtype)
         g = torch.sigmoid(self.gate(torch.cat([x_dst, m], dim=-1))) * has_in

@@ -18,6 +18,7 @@ from torch import nn
 
 from sparmodel.attention import GatedGraphAttention
 from sparmodel.batch import RELATION_IDS, GraphBatch
+from sparmodel.blocking import Blocking, TargetBlocks, map_row_blocks, target_blocks
 from sparmodel.config import ModelConfig
 from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
 
@@ -72,13 +73,18 @@ class SparSceneModel(nn.Module):
     ``forward(batch: GraphBatch) -> ModelOutput``. Stages by ``config.variant``: ``full`` runs TiL
     (``A2L``, agent -> lane), L2A (``L2A``, lane -> agent) and A2A (``A2A``); ``AL+G12`` drops A2A;
     ``AL+G2`` keeps only L2A. A dropped stage passes its input feature on to the decoder.
+
+    ``blocking`` sets the cache blocking of the forward pass (:mod:`sparmodel.blocking`;
+    ``None``: :meth:`Blocking.for_device` of the batch). It changes the schedule, not the
+    result, and is not part of the checkpoint.
     """
 
     decoder_of_type: torch.Tensor
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, blocking: Blocking | None = None) -> None:
         super().__init__()
         self.config = config
+        self.blocking = blocking
         h = config.hidden
 
         def stack(n: int) -> nn.ModuleList:
@@ -99,50 +105,75 @@ class SparSceneModel(nn.Module):
         )
 
     def _edges(
-        self, batch: GraphBatch, name: str
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        self, batch: GraphBatch, name: str, blocking: Blocking
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, TargetBlocks]:
+        """Edge index, CSR ``ptr``, encoded edges ``[E, hidden]`` and the blocks of a relation."""
         es = batch.edges[name]
-        return es.edge_index, es.ptr, self.edge_encoder(es.attr, RELATION_IDS[name], es.kind)
+        relation = RELATION_IDS[name]
+        emb = map_row_blocks(
+            lambda attr, kind: self.edge_encoder(attr, relation, kind),
+            (es.attr, es.kind),
+            blocking.edges,
+        )
+        # the CSR attention kernels serve inference on a CPU (they have no backward)
+        csr = blocking.csr and not torch.is_grad_enabled() and es.ptr.device.type == "cpu"
+        heads = self.config.heads if csr else None
+        blocks = target_blocks(es.ptr, es.edge_index[1], blocking.edges, heads)
+        return es.edge_index, es.ptr, emb, blocks
 
     def encode(self, batch: GraphBatch) -> torch.Tensor:
         """Decoder input ``[Na, 3 * hidden]``: agent feature after encoder, after L2A, after A2A."""
-        h_agent = self.agent_encoder(batch.agent_history, batch.agent_static, batch.agent_type)
-        h_lane = self.lane_encoder(
-            batch.lane_points,
-            batch.lane_type,
-            batch.lane_signal,
-            batch.lane_speed_limit,
-            batch.lane_stop_sign,
-            batch.lane_interpolating,
+        blocking = self.blocking or Blocking.for_device(batch.agent_history.device)
+        h_agent = map_row_blocks(
+            self.agent_encoder,
+            (batch.agent_history, batch.agent_static, batch.agent_type),
+            blocking.rows,
+        )
+        h_lane = map_row_blocks(
+            self.lane_encoder,
+            (
+                batch.lane_points,
+                batch.lane_type,
+                batch.lane_signal,
+                batch.lane_speed_limit,
+                batch.lane_stop_sign,
+                batch.lane_interpolating,
+            ),
+            blocking.rows,
         )
         if len(self.til):
-            ei, ptr, emb = self._edges(batch, "A2L")
+            ei, ptr, emb, blocks = self._edges(batch, "A2L", blocking)
             for layer in self.til:
-                h_lane = layer(h_agent, h_lane, ei, ptr, emb)
+                h_lane = layer(h_agent, h_lane, ei, ptr, emb, blocks)
         h_l2a = h_agent
         if len(self.l2a):
-            ei, ptr, emb = self._edges(batch, "L2A")
+            ei, ptr, emb, blocks = self._edges(batch, "L2A", blocking)
             for layer in self.l2a:
-                h_l2a = layer(h_lane, h_l2a, ei, ptr, emb)
+                h_l2a = layer(h_lane, h_l2a, ei, ptr, emb, blocks)
         h_a2a = h_l2a
         if len(self.a2a):
-            ei, ptr, emb = self._edges(batch, "A2A")
+            ei, ptr, emb, blocks = self._edges(batch, "A2A", blocking)
             for layer in self.a2a:
-                h_a2a = layer(h_a2a, h_a2a, ei, ptr, emb)
+                h_a2a = layer(h_a2a, h_a2a, ei, ptr, emb, blocks)
         return torch.cat([h_agent, h_l2a, h_a2a], dim=-1)
 
     def decode(self, features: torch.Tensor, agent_type: torch.Tensor) -> ModelOutput:
-        """Route every agent to its type's decoder (masking by index, no per-agent loop)."""
+        """Route every agent to its type's decoder (masking by index, no per-agent loop; the
+        agents of a type are decoded in blocks of ``Blocking.rows``)."""
         n, cfg = features.shape[0], self.config
+        rows = (self.blocking or Blocking.for_device(features.device)).rows
         route = self.decoder_of_type[agent_type.clamp(0, len(DECODER_OF_TYPE) - 1)]
         traj = features.new_zeros(n, cfg.num_modes, cfg.future_steps, 2)
         scores = features.new_zeros(n, cfg.num_modes) if cfg.mode_scores else None
         for d, name in enumerate(DECODER_NAMES):
             idx = torch.nonzero(route == d).squeeze(1)
-            t, s = self.decoders[name](features.index_select(0, idx))
-            traj = traj.index_copy(0, idx, t.to(traj.dtype))
-            if scores is not None and s is not None:
-                scores = scores.index_copy(0, idx, s.to(scores.dtype))
+            step = rows or max(idx.numel(), 1)
+            for part in idx.split(step) if idx.numel() else (idx,):
+                t, s = self.decoders[name](features.index_select(0, part))
+                # in place into fresh zeros: autograd records the copies, nothing is overwritten
+                traj.index_copy_(0, part, t.to(traj.dtype))
+                if scores is not None and s is not None:
+                    scores.index_copy_(0, part, s.to(scores.dtype))
         return ModelOutput(trajectories=traj, scores=scores)
 
     def forward(self, batch: GraphBatch) -> ModelOutput:

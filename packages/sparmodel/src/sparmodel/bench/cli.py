@@ -63,6 +63,9 @@ def bench_command(
     threads: int = typer.Option(0, "--threads", min=0, help="torch threads (0: default)"),
     memory: bool = typer.Option(True, "--memory/--no-memory", help="measure peak memory"),
     flops: bool = typer.Option(True, "--flops/--no-flops", help="count FLOPs of the largest batch"),
+    blocking: str = typer.Option(
+        "auto", "--blocking", help="cache blocking: auto (by device), cpu or none"
+    ),
 ) -> None:
     from rich.console import Console
 
@@ -74,6 +77,8 @@ def bench_command(
     console = Console(stderr=True)
     if dtype not in ("fp32", "bf16"):
         raise typer.BadParameter(f"--dtype must be fp32 or bf16, got {dtype!r}")
+    if blocking not in ("auto", "cpu", "none"):
+        raise typer.BadParameter(f"--blocking must be auto, cpu or none, got {blocking!r}")
     sizes = _parse_sizes(scenes)
     src = SceneSource.parse(
         source, work or (out / "data"), max(pool, max(sizes)), seed=seed, synth_preset=synth_preset
@@ -93,6 +98,7 @@ def bench_command(
         memory=memory,
         flops=flops,
         threads=threads or None,
+        blocking=blocking,
     )
     result = run_bench(opts, log=lambda s: console.print(s, highlight=False))
     paths = write_all(result, out)

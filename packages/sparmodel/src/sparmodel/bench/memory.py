@@ -80,6 +80,7 @@ def cpu_peak_memory(
     runs: int = 2,
     threads: int | None = None,
     dtype: str = "fp32",
+    blocking: str = "auto",
     timeout_s: float = 600.0,
     workdir: str | Path | None = None,
 ) -> MemoryStats:
@@ -113,6 +114,8 @@ def cpu_peak_memory(
             str(threads if threads is not None else torch.get_num_threads()),
             "--dtype",
             dtype,
+            "--blocking",
+            blocking,
         ]
         env = dict(os.environ)
         env.setdefault("PYTHONWARNINGS", "ignore")

@@ -128,6 +128,17 @@ def _memory_kind(result: dict[str, Any]) -> str:
     return "not measured"
 
 
+def _blocking_text(b: dict[str, Any] | None) -> str:
+    if not b:
+        return ""
+    if b.get("edges") is None and b.get("rows") is None and not b.get("csr"):
+        return ", no cache blocking"
+    return (
+        f", cache blocking {b.get('edges')} edges / {b.get('rows')} rows"
+        f"{', CSR attention kernels' if b.get('csr') else ''}"
+    )
+
+
 def markdown_report(result: dict[str, Any], title: str | None = None) -> str:
     """Full Markdown: machine, model, table, scaling, FLOP/s, bf16, targets."""
     m = result["machine"]
@@ -142,7 +153,7 @@ def markdown_report(result: dict[str, Any], title: str | None = None) -> str:
         f"{_fmt((m.get('load_average') or [None])[0], 2)}, at end "
         f"{_fmt((m.get('load_average_end') or [None])[0], 2)}\n"
         f"- Model: {result['model']['source']}, {result['model']['parameters']:,d} parameters, "
-        f"dtype {o['dtype']}\n"
+        f"dtype {o['dtype']}{_blocking_text(m.get('blocking'))}\n"
         f"- Scenes: {result['scenes']['source']['kind']} ({result['scenes']['num_scenes']} in the pool, "
         f"first {max(r['scenes'] for r in result['rows'])} selected), "
         f"cache `{result['scenes']['cache_dir']}`\n"

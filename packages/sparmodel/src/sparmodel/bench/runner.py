@@ -45,6 +45,7 @@ from sparmodel.bench.scenes import (
     select_scenes,
 )
 from sparmodel.bench.timing import time_interleaved
+from sparmodel.blocking import BLOCKING_PRESETS, Blocking
 
 SCHEMA = "sparmodel.bench/1"
 Log = Callable[[str], None]
@@ -76,6 +77,7 @@ class BenchOptions:
     flops: bool = True
     threads: int | None = None
     rebuild_timing: bool = True
+    blocking: str = "auto"
 
     def __post_init__(self) -> None:
         if not self.sizes or any(n < 1 for n in self.sizes):
@@ -89,6 +91,10 @@ class BenchOptions:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
+        if self.blocking not in ("auto", *BLOCKING_PRESETS):
+            raise ValueError(
+                f"blocking must be 'auto' or one of {BLOCKING_PRESETS}, got {self.blocking!r}"
+            )
 
 
 def machine_info(device: torch.device) -> dict[str, Any]:
@@ -228,6 +234,9 @@ def run_bench(opts: BenchOptions, log: Log = print) -> dict[str, Any]:
     rebuild = _sparse_rebuild_seconds(pool, ids, log) if opts.rebuild_timing else None
 
     model, config = build_model(opts.model, device)
+    if opts.blocking != "auto":
+        model.blocking = Blocking.preset(opts.blocking)
+    machine["blocking"] = asdict(model.blocking or Blocking.for_device(device))
     model_file = save_model_file(model, config, out_dir / ".bench_model.pt")
 
     rows: list[dict[str, Any]] = []
@@ -323,7 +332,7 @@ def _measure_row(
             else:
                 mem = cpu_peak_memory(
                     g, model_file, runs=opts.memory_runs, threads=torch.get_num_threads(),
-                    dtype=opts.dtype, workdir=opts.out_dir,
+                    dtype=opts.dtype, blocking=opts.blocking, workdir=opts.out_dir,
                 ).to_dict()  # fmt: skip
         lat = lats[v]
         mem_txt = f", peak {mem['peak_mb']:.0f} MiB" if mem else ""
