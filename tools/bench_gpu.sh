@@ -45,7 +45,7 @@ if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1 \
     DEVICE=cuda
     say "GPU: $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
     SIZES="1,2,4,32,80"; RUNS=200; WARMUP=20; BUDGET=8; POOL=160
-    VARIANTS="sparse,distance,equal_reach,dense"; BF16_MEM=(--memory)
+    VARIANTS="sparse,distance,equal_reach,dense,dense_all"; BF16_MEM=(--memory)
 else
     echo "no CUDA device: CPU fallback (short run)" > "$OUT/gpu.txt"
     DEVICE=cpu

@@ -234,6 +234,26 @@ def test_dense_graph_counts_per_scene_blocks() -> None:
     np.testing.assert_allclose(
         rel.attr, edge_attr(g.lanes.pose, g.agents.pose, src, dst), atol=1e-6
     )
+    assert d.relations["A2L"] is g.relations["A2L"]  # kept unless asked for
+
+    # A2L dense as well: every visible agent -> every lane of its scene
+    full = build_dense_graph(g, relations=("A2L", "L2A", "A2A"))
+    a2l = full.relations["A2L"]
+    assert a2l.num_edges == int((nlanes * nvis).sum())
+    assert edge_set(a2l) == {(a, lane) for lane, a in want_l2a}
+    assert_csr_valid(a2l, a_scene.size)
+    src, dst = a2l.edge_index()
+    np.testing.assert_allclose(
+        a2l.attr, edge_attr(g.agents.pose, g.lanes.pose, src, dst), atol=1e-6
+    )
+    assert (a2l.src, a2l.dst) == ("agent", "lane")
+    assert edge_set(full.relations["L2A"]) == want_l2a
+    only_a2l = build_dense_graph(g, relations=("A2L",))
+    assert only_a2l.relations["L2A"] is g.relations["L2A"]
+    with pytest.raises(ValueError, match="relations must be a non-empty subset"):
+        build_dense_graph(g, relations=("L2L_F",))
+    with pytest.raises(ValueError, match="relations must be a non-empty subset"):
+        build_dense_graph(g, relations=())
 
 
 def test_dense_contains_every_distance_graph() -> None:

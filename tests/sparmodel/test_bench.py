@@ -69,9 +69,12 @@ def test_result_keys_and_rows(bench_result: tuple[dict, Path]) -> None:
             assert lat["runs"] == len(lat["times_ms"]) >= 1
             assert lat["median_ms"] > 0 and lat["p90_ms"] >= lat["min_ms"]
             assert cell["memory"] is None
-            # nodes and the lane-lane/A2L relations are shared by all variants
-            for rel in ("A2L", "L2L_F", "L2L_O"):
+            # nodes and the lane-lane relations are shared by all variants, A2L by all but
+            # dense_all (which connects every visible agent to every lane of its scene)
+            for rel in ("L2L_F", "L2L_O") if v == "dense_all" else ("A2L", "L2L_F", "L2L_O"):
                 assert cell["edges"][rel] == row["variants"]["sparse"]["edges"][rel]
+            if v == "dense_all":
+                assert cell["edges"]["L2A"] == cell["edges"]["A2L"]  # the same pairs, reversed
             e = cell["edges"]
             assert e["model_total"] == e["A2L"] + e["L2A"] + e["A2A"]
             assert cell["edges_per_agent"]["L2A"] == pytest.approx(e["L2A"] / row["visible_agents"])

@@ -161,11 +161,19 @@ def test_variants_keep_nodes_and_lane_relations() -> None:
     radii = equal_reach_radii(g)
     assert radii.equal_a2a > 0 and radii.equal_l2a > 0
     variants, secs = build_variants(g, radii)
-    assert set(variants) == set(secs) == {"sparse", "distance", "equal_reach", "dense"}
+    assert set(variants) == set(secs) == {"sparse", "distance", "equal_reach", "dense", "dense_all"}
     assert variants["sparse"] is g
-    for v in variants.values():
+    for name, v in variants.items():
         assert v.agents is g.agents and v.lanes is g.lanes
-        assert v.relations["A2L"] is g.relations["A2L"]
+        assert (v.relations["A2L"] is g.relations["A2L"]) == (name != "dense_all")
+    # dense_all: A2L connects every visible agent to every lane of its scene
+    nvis = np.bincount(g.agent_scene[g.agents.visible], minlength=2)
+    nlanes = np.bincount(g.lane_scene, minlength=2)
+    assert variants["dense_all"].relations["A2L"].num_edges == int((nvis * nlanes).sum())
+    for rel in ("L2A", "A2A"):
+        np.testing.assert_array_equal(
+            variants["dense_all"].relations[rel].indices, variants["dense"].relations[rel].indices
+        )
     # a radius graph with huge radii is the dense graph
     big = build_variants(g, Radii(distance_l2a=1e6, distance_a2a=1e6), ("sparse", "distance"))[0]
     dense = variants["dense"]

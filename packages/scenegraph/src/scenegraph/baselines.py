@@ -78,10 +78,8 @@ def _relation(
     )
 
 
-def _replace(g: SceneGraph, l2a: Relation, a2a: Relation) -> SceneGraph:
-    relations = dict(g.relations)
-    relations["L2A"] = l2a
-    relations["A2A"] = a2a
+def _replace(g: SceneGraph, new: dict[str, Relation]) -> SceneGraph:
+    relations = {**g.relations, **new}
     return SceneGraph(
         scenario_ids=g.scenario_ids,
         agents=g.agents,
@@ -182,7 +180,7 @@ def build_distance_graph(
     else:
         a2a_src = a2a_dst = np.zeros(0, np.int64)
     a2a = _relation("agent", "agent", a2a_src, a2a_dst, na, g.agents.pose, g.agents.pose)
-    return _replace(g, l2a, a2a)
+    return _replace(g, {"L2A": l2a, "A2A": a2a})
 
 
 def _scene_blocks(scene: npt.NDArray[np.integer], members: I64, num_scenes: int) -> tuple[I64, I64]:
@@ -210,14 +208,26 @@ def _cross(
     return src, dst
 
 
-def build_dense_graph(g: SceneGraph) -> SceneGraph:
-    """Dense baseline of ``g``: full attention within each scene.
+#: the relations :func:`build_dense_graph` can make all-pairs
+DENSE_RELATIONS = ("A2L", "L2A", "A2A")
+
+
+def build_dense_graph(g: SceneGraph, relations: tuple[str, ...] = ("L2A", "A2A")) -> SceneGraph:
+    """Dense baseline of ``g``: full attention within each scene for ``relations``.
 
     ``L2A``: every lane -> every visible agent of the same scene
     (``sum_s Nl_s * Na_vis_s`` edges); ``A2A``: every ordered pair of distinct visible agents of
-    the same scene (``sum_s Na_vis_s * (Na_vis_s - 1)`` edges). Built block by block with
-    index arithmetic (no per-edge Python loop); ``A2L``, ``L2L_F``, ``L2L_O`` kept from ``g``.
+    the same scene (``sum_s Na_vis_s * (Na_vis_s - 1)`` edges); ``A2L`` (only when asked for):
+    every visible agent -> every lane of the same scene (``sum_s Na_vis_s * Nl_s``). Built
+    block by block with index arithmetic (no per-edge Python loop); every other relation
+    (``L2L_F``, ``L2L_O``, and ``A2L`` by default) is kept from ``g``.
     """
+    bad = [r for r in relations if r not in DENSE_RELATIONS]
+    if bad or not relations:
+        raise ValueError(
+            f"build_dense_graph: relations must be a non-empty subset of {DENSE_RELATIONS}, "
+            f"got {relations!r}"
+        )
     na = g.agents.num_nodes
     nl = g.lanes.num_nodes
     ns = max(
@@ -225,20 +235,25 @@ def build_dense_graph(g: SceneGraph) -> SceneGraph:
     )
     vis = np.flatnonzero(g.agents.visible).astype(np.int64)
     vis_scene = g.agent_scene[vis].astype(np.int64)
-
-    lanes_sorted, lane_starts = _scene_blocks(g.lane_scene, np.arange(nl, dtype=np.int64), ns)
-    lane_counts = np.bincount(g.lane_scene, minlength=ns).astype(np.int64)
-    l2a_src, l2a_dst = _cross(vis, vis_scene, lanes_sorted, lane_starts, lane_counts)
-    l2a = _relation("lane", "agent", l2a_src, l2a_dst, na, g.lanes.pose, g.agents.pose)
-
     vis_sorted, vis_starts = _scene_blocks(g.agent_scene, vis, ns)
     vis_counts = np.bincount(vis_scene, minlength=ns).astype(np.int64)
-    a2a_src, a2a_dst = _cross(vis, vis_scene, vis_sorted, vis_starts, vis_counts)
-    keep = a2a_src != a2a_dst
-    a2a = _relation(
-        "agent", "agent", a2a_src[keep], a2a_dst[keep], na, g.agents.pose, g.agents.pose
-    )
-    return _replace(g, l2a, a2a)
+    dense: dict[str, Relation] = {}
+    if "L2A" in relations:
+        lanes_sorted, lane_starts = _scene_blocks(g.lane_scene, np.arange(nl, dtype=np.int64), ns)
+        lane_counts = np.bincount(g.lane_scene, minlength=ns).astype(np.int64)
+        src, dst = _cross(vis, vis_scene, lanes_sorted, lane_starts, lane_counts)
+        dense["L2A"] = _relation("lane", "agent", src, dst, na, g.lanes.pose, g.agents.pose)
+    if "A2A" in relations:
+        src, dst = _cross(vis, vis_scene, vis_sorted, vis_starts, vis_counts)
+        keep = src != dst
+        dense["A2A"] = _relation(
+            "agent", "agent", src[keep], dst[keep], na, g.agents.pose, g.agents.pose
+        )
+    if "A2L" in relations:
+        lanes = np.arange(nl, dtype=np.int64)
+        src, dst = _cross(lanes, g.lane_scene.astype(np.int64), vis_sorted, vis_starts, vis_counts)
+        dense["A2L"] = _relation("agent", "lane", src, dst, nl, g.agents.pose, g.lanes.pose)
+    return _replace(g, dense)
 
 
 def edge_lengths(g: SceneGraph, relation: str = "A2A") -> F64:

@@ -51,7 +51,7 @@ def bench_command(
         20.0, "--budget", help="max measured seconds per cell (0: no cap)"
     ),
     variants: str = typer.Option(
-        "sparse,distance,equal_reach,dense", "--variants", help="graphs to compare"
+        "sparse,distance,equal_reach,dense,dense_all", "--variants", help="graphs to compare"
     ),
     min_runs: int = typer.Option(3, "--min-runs", min=1, help="timed runs per cell at least"),
     work: Path | None = typer.Option(None, "--work", help="synthetic artifacts (default OUT/data)"),

@@ -1,4 +1,4 @@
-"""The same batch as four graphs: ours (sparse, topology-guided) and three baselines.
+"""The same batch as five graphs: ours (sparse, topology-guided) and four baselines.
 
 * ``sparse``: the batch as built by :func:`scenegraph.build.build_scene_graph` (cache) and
   :func:`scenegraph.collate.collate`.
@@ -8,10 +8,13 @@
   lengths (:func:`scenegraph.baselines.equal_reach_radius`), ``A2A`` and ``L2A`` each at the
   radius of its own relation, computed once on the largest batch and used for every size.
 * ``dense``: :func:`scenegraph.baselines.build_dense_graph` (every lane to every visible agent
-  and every ordered visible pair of the same scene, full attention).
+  and every ordered visible pair of the same scene, full attention); ``A2L`` is ours.
+* ``dense_all``: the dense graph with ``A2L`` all-pairs as well (every visible agent to every
+  lane of its scene): every relation the message passing reads connects all agents and lanes
+  of a scene.
 
-All four keep the nodes and the ``A2L``, ``L2L_F``, ``L2L_O`` relations, so the same model runs
-on each with the same operator; only ``L2A`` and ``A2A`` differ.
+All keep the nodes and the ``L2L_F``, ``L2L_O`` relations, and all but ``dense_all`` keep
+``A2L``, so the same model runs on each with the same operator.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from scenegraph.baselines import (
 from scenegraph.graph import RELATIONS, SceneGraph
 
 #: graph variants in table order
-VARIANTS = ("sparse", "distance", "equal_reach", "dense")
+VARIANTS = ("sparse", "distance", "equal_reach", "dense", "dense_all")
 #: the relations the model's message passing reads (TiL, L2A, A2A)
 MODEL_RELATIONS = ("A2L", "L2A", "A2A")
 EQUAL_REACH_QUANTILE = 0.95
@@ -77,6 +80,8 @@ def build_variant(g: SceneGraph, variant: str, radii: Radii) -> SceneGraph:
         return build_distance_graph(g, l2a_radius=radii.equal_l2a, a2a_radius=radii.equal_a2a)
     if variant == "dense":
         return build_dense_graph(g)
+    if variant == "dense_all":
+        return build_dense_graph(g, relations=("A2L", "L2A", "A2A"))
     raise ValueError(f"unknown graph variant {variant!r}; choose from {VARIANTS}")
 
 

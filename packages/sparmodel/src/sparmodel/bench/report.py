@@ -22,7 +22,8 @@ VARIANT_TITLES = {
     "sparse": "SparScene graph (ours)",
     "distance": "distance graph (L2A 30 m, A2A 50 m)",
     "equal_reach": "distance graph at equal reach",
-    "dense": "dense graph (full attention)",
+    "dense": "dense graph (full attention over L2A and A2A; A2L ours)",
+    "dense_all": "dense graph, A2L too (every agent and lane of a scene connected)",
 }
 
 

@@ -426,9 +426,12 @@ def _targets(
         if mem:
             gb = mem["peak_mb"] / 1024.0
             out["eighty_scenes_peak_gib"] = {"limit": big[1], "value": gb, "met": gb <= big[1]}
-        if "dense" in r["ratios"] and r["ratios"]["dense"]["latency"] is not None:
-            v = r["ratios"]["dense"]["latency"]
-            out["dense_slowdown_80"] = {"limit": 3.0, "value": v, "met": v >= 3.0}
+        # the dense graph connects "all agents and lanes of a scene": dense_all; the
+        # dense graph that keeps our A2L is reported beside it
+        for variant in ("dense_all", "dense"):
+            ratio = r["ratios"].get(variant, {}).get("latency")
+            if ratio is not None:
+                out[f"{variant}_slowdown_80"] = {"limit": 3.0, "value": ratio, "met": ratio >= 3.0}
         if "equal_reach" in r["ratios"]:
             er = r["ratios"]["equal_reach"]
             if er["latency"] is not None and er["edges"]:
