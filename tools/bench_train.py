@@ -89,8 +89,16 @@ def scene_stats(graphs) -> dict[str, float]:
 
 
 def bench_preset(
-    preset: str, graphs, batch_scenes: int, steps: int, warmup: int, device: torch.device, amp: bool
+    preset: str,
+    graphs,
+    batch_scenes: int,
+    steps: int,
+    warmup: int,
+    device: torch.device,
+    amp: bool,
+    blocking: str = "auto",
 ) -> dict[str, float]:
+    from sparmodel.blocking import Blocking
     from sparmodel.config import ModelConfig
     from sparmodel.data import collate_scenes
     from sparmodel.model import SparSceneModel, count_parameters
@@ -98,7 +106,8 @@ def bench_preset(
 
     torch.manual_seed(0)
     cfg = ModelConfig.preset(preset)
-    model = SparSceneModel(cfg).to(device)
+    model = SparSceneModel(cfg, None if blocking == "auto" else Blocking.preset(blocking))
+    model = model.to(device)
     opt = make_optimizer(model)
     n = len(graphs)
     groups = [
@@ -162,6 +171,9 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     ap.add_argument("--no-amp", action="store_true")
+    ap.add_argument(
+        "--blocking", choices=("auto", "cpu", "none"), default="auto", help="cache blocking"
+    )
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
     if args.threads:
@@ -179,13 +191,21 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "load_avg_1m_before": round(os.getloadavg()[0], 2),
         "amp_bf16": device.type == "cuda" and not args.no_amp,
+        "blocking": args.blocking,
         "input": args.real or "synthetic womd preset",
         "scenes": scene_stats(graphs),
         "cache": cache_read_time(args.scenes, args.seed, args.batch_scenes),
         "synth_and_build_s": round(build_s, 2),
         "runs": [
             bench_preset(
-                p, graphs, args.batch_scenes, args.steps, args.warmup, device, not args.no_amp
+                p,
+                graphs,
+                args.batch_scenes,
+                args.steps,
+                args.warmup,
+                device,
+                not args.no_amp,
+                args.blocking,
             )
             for p in args.presets
         ],

@@ -60,6 +60,7 @@ def test_blocking_presets_and_validation():
     assert Blocking.preset("none") == Blocking(edges=None, rows=None, csr=False)
     assert Blocking.for_device(torch.device("cpu")) == Blocking.preset("cpu")
     assert Blocking.for_device(torch.device("cuda")) == Blocking.preset("none")
+    assert Blocking.for_device(torch.device("cpu"), autograd=True) == Blocking.preset("none")
     with pytest.raises(ValueError, match="Blocking.edges must be >= 1"):
         Blocking(edges=0)
     with pytest.raises(ValueError, match="Blocking.rows must be >= 1"):

@@ -11,8 +11,10 @@ to 364 ms (blocks of 512 lanes); ``docs/benchmarks.md``, "Cache blocking".
 The rewrite is exact: every block computes the same per-edge and per-target values as the
 whole tensor would, a target's edges are never split across blocks (its segment softmax stays
 whole), and the results are concatenated in order. On CUDA there is nothing to gain (no
-per-core cache to fit, and many small kernels cost launches), so :meth:`Blocking.for_device`
-gives one block there.
+per-core cache to fit, and many small kernels cost launches), and with autograd every block's
+tensors are kept for backward anyway (a CPU training step of the ``paper`` preset on 8 scenes
+took 1.23 s blocked against 1.03 s unblocked), so :meth:`Blocking.for_device` gives one block
+in both cases: blocking is an inference optimisation for CPUs.
 
 Without autograd, a block's attention can also run on ``torch.sparse`` CSR kernels
 (:class:`HeadCSR`, ``Blocking.csr``): the query-key products of all heads as one sampled
@@ -60,9 +62,10 @@ class Blocking:
         raise ValueError(f"unknown Blocking preset {name!r}; choose from {BLOCKING_PRESETS}")
 
     @classmethod
-    def for_device(cls, device: torch.device) -> Blocking:
-        """``cpu`` blocking on a CPU, one block elsewhere."""
-        return cls.preset("cpu" if device.type == "cpu" else "none")
+    def for_device(cls, device: torch.device, autograd: bool = False) -> Blocking:
+        """``cpu`` blocking for inference on a CPU; one block on other devices or when
+        ``autograd`` records the pass (training)."""
+        return cls.preset("cpu" if device.type == "cpu" and not autograd else "none")
 
 
 @dataclass(frozen=True)

@@ -75,8 +75,9 @@ class SparSceneModel(nn.Module):
     ``AL+G2`` keeps only L2A. A dropped stage passes its input feature on to the decoder.
 
     ``blocking`` sets the cache blocking of the forward pass (:mod:`sparmodel.blocking`;
-    ``None``: :meth:`Blocking.for_device` of the batch). It changes the schedule, not the
-    result, and is not part of the checkpoint.
+    ``None``: :meth:`Blocking.for_device` of the batch, i.e. blocked for inference on a CPU and
+    unblocked for training or CUDA). It changes the schedule, not the result, and is not part
+    of the checkpoint.
     """
 
     decoder_of_type: torch.Tensor
@@ -104,6 +105,11 @@ class SparSceneModel(nn.Module):
             "decoder_of_type", torch.tensor(DECODER_OF_TYPE, dtype=torch.int64), persistent=False
         )
 
+    def _blocking(self, device: torch.device) -> Blocking:
+        if self.blocking is not None:
+            return self.blocking
+        return Blocking.for_device(device, autograd=torch.is_grad_enabled())
+
     def _edges(
         self, batch: GraphBatch, name: str, blocking: Blocking
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, TargetBlocks]:
@@ -123,7 +129,7 @@ class SparSceneModel(nn.Module):
 
     def encode(self, batch: GraphBatch) -> torch.Tensor:
         """Decoder input ``[Na, 3 * hidden]``: agent feature after encoder, after L2A, after A2A."""
-        blocking = self.blocking or Blocking.for_device(batch.agent_history.device)
+        blocking = self._blocking(batch.agent_history.device)
         h_agent = map_row_blocks(
             self.agent_encoder,
             (batch.agent_history, batch.agent_static, batch.agent_type),
@@ -161,7 +167,7 @@ class SparSceneModel(nn.Module):
         """Route every agent to its type's decoder (masking by index, no per-agent loop; the
         agents of a type are decoded in blocks of ``Blocking.rows``)."""
         n, cfg = features.shape[0], self.config
-        rows = (self.blocking or Blocking.for_device(features.device)).rows
+        rows = self._blocking(features.device).rows
         route = self.decoder_of_type[agent_type.clamp(0, len(DECODER_OF_TYPE) - 1)]
         traj = features.new_zeros(n, cfg.num_modes, cfg.future_steps, 2)
         scores = features.new_zeros(n, cfg.num_modes) if cfg.mode_scores else None
