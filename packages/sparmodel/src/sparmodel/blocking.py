@@ -167,21 +167,20 @@ def target_blocks(
     block holds fewer than ``max_edges`` plus the largest in-degree edges.
     """
     nd, e = ptr.shape[0] - 1, dst.shape[0]
-    p = ptr.detach().cpu().numpy()
-    local_ptr: tuple[torch.Tensor, ...]
     if max_edges is None or e <= max_edges or nd <= 1:
-        cuts = np.array([0, nd], dtype=np.int64)
-        local_dst, local_ptr = dst, (ptr,)
-    else:
-        starts = np.flatnonzero(np.diff(p[:-1] // max_edges)) + 1
-        cuts = np.concatenate([[0], starts, [nd]]).astype(np.int64)
-        # first target of every target's block, then per edge: dst minus its block's first
-        block_of_target = np.repeat(np.arange(len(cuts) - 1), np.diff(cuts))
-        first = torch.from_numpy(cuts[block_of_target]).to(dst.device)
-        local_dst = dst - first.index_select(0, dst)
-        local_ptr = tuple(
-            ptr[t0 : t1 + 1] - int(p[t0]) for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True)
-        )
+        # one block from the shapes alone: no copy of ptr to the host (no CUDA sync)
+        csr1 = (HeadCSR.of_block(ptr, dst, heads),) if heads else None
+        return TargetBlocks((0, nd), (0, e), (ptr,), dst, csr1, heads if heads else None)
+    p = ptr.detach().cpu().numpy()
+    starts = np.flatnonzero(np.diff(p[:-1] // max_edges)) + 1
+    cuts = np.concatenate([[0], starts, [nd]]).astype(np.int64)
+    # first target of every target's block, then per edge: dst minus its block's first target
+    block_of_target = np.repeat(np.arange(len(cuts) - 1), np.diff(cuts))
+    first = torch.from_numpy(cuts[block_of_target]).to(dst.device)
+    local_dst = dst - first.index_select(0, dst)
+    local_ptr = tuple(
+        ptr[t0 : t1 + 1] - int(p[t0]) for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True)
+    )
     edge_cuts = p[cuts]
     csr = None
     if heads:
