@@ -106,7 +106,7 @@ def bench_preset(
 
     torch.manual_seed(0)
     cfg = ModelConfig.preset(preset)
-    model = SparSceneModel(cfg, None if blocking == "auto" else Blocking.preset(blocking))
+    model = SparSceneModel(cfg, Blocking.from_name(blocking))
     model = model.to(device)
     opt = make_optimizer(model)
     n = len(graphs)
@@ -153,6 +153,8 @@ def bench_preset(
 
 
 def main() -> None:
+    from sparmodel.blocking import BLOCKING_CHOICES
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["cpu-small", "paper"])
     ap.add_argument("--batch-scenes", type=int, default=8)
@@ -171,9 +173,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     ap.add_argument("--no-amp", action="store_true")
-    ap.add_argument(
-        "--blocking", choices=("auto", "cpu", "none"), default="auto", help="cache blocking"
-    )
+    ap.add_argument("--blocking", choices=BLOCKING_CHOICES, default="auto", help="cache blocking")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
     if args.threads:

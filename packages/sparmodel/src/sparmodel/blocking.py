@@ -32,6 +32,8 @@ import numpy as np
 import torch
 
 BLOCKING_PRESETS = ("cpu", "none")
+#: what a command line may name: ``auto`` (chosen per forward pass) or a preset
+BLOCKING_CHOICES = ("auto", *BLOCKING_PRESETS)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,12 @@ class Blocking:
         if name == "none":
             return cls(edges=None, rows=None, csr=False)
         raise ValueError(f"unknown Blocking preset {name!r}; choose from {BLOCKING_PRESETS}")
+
+    @classmethod
+    def from_name(cls, name: str) -> Blocking | None:
+        """A :data:`BLOCKING_CHOICES` name: ``auto`` is ``None`` (the model then asks
+        :meth:`for_device` on every forward pass), anything else :meth:`preset`."""
+        return None if name == "auto" else cls.preset(name)
 
     @classmethod
     def for_device(cls, device: torch.device, autograd: bool = False) -> Blocking:
@@ -167,35 +175,33 @@ def target_blocks(
     block holds fewer than ``max_edges`` plus the largest in-degree edges.
     """
     nd, e = ptr.shape[0] - 1, dst.shape[0]
+    targets: tuple[int, ...]
+    edge_cuts: tuple[int, ...]
+    local_ptr: tuple[torch.Tensor, ...]
     if max_edges is None or e <= max_edges or nd <= 1:
         # one block from the shapes alone: no copy of ptr to the host (no CUDA sync)
-        csr1 = (HeadCSR.of_block(ptr, dst, heads),) if heads else None
-        return TargetBlocks((0, nd), (0, e), (ptr,), dst, csr1, heads if heads else None)
-    p = ptr.detach().cpu().numpy()
-    starts = np.flatnonzero(np.diff(p[:-1] // max_edges)) + 1
-    cuts = np.concatenate([[0], starts, [nd]]).astype(np.int64)
-    # first target of every target's block, then per edge: dst minus its block's first target
-    block_of_target = np.repeat(np.arange(len(cuts) - 1), np.diff(cuts))
-    first = torch.from_numpy(cuts[block_of_target]).to(dst.device)
-    local_dst = dst - first.index_select(0, dst)
-    local_ptr = tuple(
-        ptr[t0 : t1 + 1] - int(p[t0]) for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True)
-    )
-    edge_cuts = p[cuts]
+        targets, edge_cuts, local_ptr, local_dst = (0, nd), (0, e), (ptr,), dst
+    else:
+        p = ptr.detach().cpu().numpy()
+        starts = np.flatnonzero(np.diff(p[:-1] // max_edges)) + 1
+        cuts = np.concatenate([[0], starts, [nd]]).astype(np.int64)
+        # first target of every target's block, then per edge: dst minus its block's first
+        block_of_target = np.repeat(np.arange(len(cuts) - 1), np.diff(cuts))
+        first = torch.from_numpy(cuts[block_of_target]).to(dst.device)
+        local_dst = dst - first.index_select(0, dst)
+        targets = tuple(int(c) for c in cuts)
+        edge_cuts = tuple(int(c) for c in p[cuts])
+        local_ptr = tuple(
+            ptr[t0 : t1 + 1] - e0
+            for t0, t1, e0 in zip(targets[:-1], targets[1:], edge_cuts[:-1], strict=True)
+        )
     csr = None
     if heads:
         csr = tuple(
-            HeadCSR.of_block(local_ptr[b], local_dst[edge_cuts[b] : edge_cuts[b + 1]], heads)
-            for b in range(len(local_ptr))
+            HeadCSR.of_block(lp, local_dst[e0:e1], heads)
+            for lp, e0, e1 in zip(local_ptr, edge_cuts[:-1], edge_cuts[1:], strict=True)
         )
-    return TargetBlocks(
-        tuple(int(c) for c in cuts),
-        tuple(int(c) for c in edge_cuts),
-        local_ptr,
-        local_dst,
-        csr,
-        heads if csr is not None else None,
-    )
+    return TargetBlocks(targets, edge_cuts, local_ptr, local_dst, csr, heads or None)
 
 
 def map_row_blocks(

@@ -173,8 +173,8 @@ class SparSceneModel(nn.Module):
         scores = features.new_zeros(n, cfg.num_modes) if cfg.mode_scores else None
         for d, name in enumerate(DECODER_NAMES):
             idx = torch.nonzero(route == d).squeeze(1)
-            step = rows or max(idx.numel(), 1)
-            for part in idx.split(step) if idx.numel() else (idx,):
+            # an empty type still runs once (on no rows), so every decoder takes part in backward
+            for part in idx.split(rows or max(idx.numel(), 1)):
                 t, s = self.decoders[name](features.index_select(0, part))
                 # in place into fresh zeros: autograd records the copies, nothing is overwritten
                 traj.index_copy_(0, part, t.to(traj.dtype))

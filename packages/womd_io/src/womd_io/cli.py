@@ -94,17 +94,12 @@ def _expand_sources(src: list[Path]) -> list[Path]:
     return out
 
 
-def _parquet_info(path: Path) -> dict[str, Any]:
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    from womd_io.reader import dataset_shards
-
-    shards = dataset_shards(path)
-    info: dict[str, Any] = {
+def _empty_info(path: Path, fmt: str, shards: int, size: int) -> dict[str, Any]:
+    """The counters that ``info`` fills in, all at zero."""
+    return {
         "path": str(path),
-        "format": "parquet",
-        "shards": len(shards),
+        "format": fmt,
+        "shards": shards,
         "scenarios": 0,
         "tracks": 0,
         "tracks_by_type": Counter(),
@@ -112,8 +107,18 @@ def _parquet_info(path: Path) -> dict[str, Any]:
         "map_features_by_kind": Counter(),
         "signal_states": 0,
         "steps": Counter(),
-        "bytes": 0,
+        "bytes": size,
     }
+
+
+def _parquet_info(path: Path) -> dict[str, Any]:
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from womd_io.reader import dataset_shards
+
+    shards = dataset_shards(path)
+    info = _empty_info(path, "parquet", len(shards), 0)
     for files in shards:
         info["bytes"] += sum(os.path.getsize(f) for f in files.values())
         sc = pq.read_table(
@@ -135,19 +140,7 @@ def _parquet_info(path: Path) -> dict[str, Any]:
 def _tfrecord_info(path: Path) -> dict[str, Any]:
     from womd_io.reader import read_tfrecord_scenarios
 
-    info: dict[str, Any] = {
-        "path": str(path),
-        "format": "tfrecord",
-        "shards": 1,
-        "scenarios": 0,
-        "tracks": 0,
-        "tracks_by_type": Counter(),
-        "map_features": 0,
-        "map_features_by_kind": Counter(),
-        "signal_states": 0,
-        "steps": Counter(),
-        "bytes": path.stat().st_size,
-    }
+    info = _empty_info(path, "tfrecord", 1, path.stat().st_size)
     for scn in read_tfrecord_scenarios(path):
         info["scenarios"] += 1
         info["tracks"] += scn.tracks.num_tracks

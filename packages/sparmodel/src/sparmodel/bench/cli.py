@@ -73,12 +73,13 @@ def bench_command(
     from sparmodel.bench.report import markdown_table, write_all
     from sparmodel.bench.runner import BenchOptions, run_bench
     from sparmodel.bench.scenes import SceneSource
+    from sparmodel.blocking import BLOCKING_CHOICES
 
     console = Console(stderr=True)
     if dtype not in ("fp32", "bf16"):
         raise typer.BadParameter(f"--dtype must be fp32 or bf16, got {dtype!r}")
-    if blocking not in ("auto", "cpu", "none"):
-        raise typer.BadParameter(f"--blocking must be auto, cpu or none, got {blocking!r}")
+    if blocking not in BLOCKING_CHOICES:
+        raise typer.BadParameter(f"--blocking must be one of {BLOCKING_CHOICES}, got {blocking!r}")
     sizes = _parse_sizes(scenes)
     src = SceneSource.parse(
         source, work or (out / "data"), max(pool, max(sizes)), seed=seed, synth_preset=synth_preset

@@ -19,7 +19,7 @@ import torch
 from sparmodel.batch import GraphBatch
 from sparmodel.bench.graphio import load_graph
 from sparmodel.bench.models import load_model_file, make_forward
-from sparmodel.blocking import BLOCKING_PRESETS, Blocking
+from sparmodel.blocking import BLOCKING_CHOICES, Blocking
 
 
 def peak_rss_kib() -> int:
@@ -47,15 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch default)")
     p.add_argument("--dtype", choices=("fp32", "bf16"), default="fp32")
-    p.add_argument(
-        "--blocking", choices=("auto", *BLOCKING_PRESETS), default="auto", help="cache blocking"
-    )
+    p.add_argument("--blocking", choices=BLOCKING_CHOICES, default="auto", help="cache blocking")
     args = p.parse_args(argv)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     model = load_model_file(args.model, "cpu")
-    if args.blocking != "auto":
-        model.blocking = Blocking.preset(args.blocking)
+    model.blocking = Blocking.from_name(args.blocking)
     batch = GraphBatch.from_graph(load_graph(args.graph))
     proc = psutil.Process()
     before = proc.memory_info().rss

@@ -45,7 +45,7 @@ from sparmodel.bench.scenes import (
     select_scenes,
 )
 from sparmodel.bench.timing import time_interleaved
-from sparmodel.blocking import BLOCKING_PRESETS, Blocking
+from sparmodel.blocking import BLOCKING_CHOICES, Blocking
 
 SCHEMA = "sparmodel.bench/1"
 Log = Callable[[str], None]
@@ -91,9 +91,9 @@ class BenchOptions:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.dtype not in ("fp32", "bf16"):
             raise ValueError(f"dtype must be 'fp32' or 'bf16', got {self.dtype!r}")
-        if self.blocking not in ("auto", *BLOCKING_PRESETS):
+        if self.blocking not in BLOCKING_CHOICES:
             raise ValueError(
-                f"blocking must be 'auto' or one of {BLOCKING_PRESETS}, got {self.blocking!r}"
+                f"blocking must be 'auto' or one of {BLOCKING_CHOICES[1:]}, got {self.blocking!r}"
             )
 
 
@@ -234,8 +234,7 @@ def run_bench(opts: BenchOptions, log: Log = print) -> dict[str, Any]:
     rebuild = _sparse_rebuild_seconds(pool, ids, log) if opts.rebuild_timing else None
 
     model, config = build_model(opts.model, device)
-    if opts.blocking != "auto":
-        model.blocking = Blocking.preset(opts.blocking)
+    model.blocking = Blocking.from_name(opts.blocking)
     machine["blocking"] = asdict(model.blocking or Blocking.for_device(device))
     model_file = save_model_file(model, config, out_dir / ".bench_model.pt")
 
