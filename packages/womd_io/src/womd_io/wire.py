@@ -1,6 +1,6 @@
 """Vectorized reading of the protobuf wire format: many small messages at once.
 
-The fast decoder (:mod:`womd_io.codec`) hands these functions the byte ranges of thousands of
+The fast decoder (:mod:`womd_io.wire_decode`, :mod:`womd_io.wire_map`) hands these functions the byte ranges of thousands of
 sub-messages of one serialized scene (lanes, neighbours, boundary segments) and gets back
 numpy arrays, one entry per field, instead of walking the bytes in Python. Every message is
 read field by field in lockstep: iteration ``k`` decodes the ``k``-th field of every message
@@ -11,6 +11,10 @@ Anything these readers do not handle exactly as upb does (field number 0, group 
 wire types, a varint longer than 10 bytes or one whose 10th byte carries bits beyond 64, a
 length running past its message) raises :class:`Fallback`; the decoder then takes the
 generic upb path for the whole scene, so results stay identical.
+
+The scalar readers at the end (:func:`read_varint`, :func:`message_fields`,
+:func:`field_spans`, ...) walk one message in Python: for the top-level fields of a scene and
+the rare layouts the vectorized readers leave aside.
 
 Wire format: https://protobuf.dev/programming-guides/encoding/
 """
@@ -32,6 +36,13 @@ __all__ = [
     "tokenize",
     "packed_varints",
     "as_int32",
+    "ByteRegions",
+    "read_varint",
+    "message_fields",
+    "field_spans",
+    "packed_varint_list",
+    "signed",
+    "closed_enum",
 ]
 
 WT_VARINT, WT_I64, WT_LEN, WT_I32 = 0, 1, 2, 5
@@ -322,3 +333,110 @@ class ByteRegions:
         start[m] = self.vend[loc[m]]
         stop[m] = start[m] + self.length[loc[m]]
         return Tokens(msg, key >> 3, wt, start, stop, value)
+
+
+# --------------------------------------------------------------------------------------
+# scalar readers: one message at a time, in Python
+# --------------------------------------------------------------------------------------
+
+
+def read_varint(b: bytes, p: int) -> tuple[int, int]:
+    """Decode a varint at ``p``; returns (value, next position)."""
+    c = b[p]
+    if c < 0x80:
+        return c, p + 1
+    result = c & 0x7F
+    shift = 7
+    p += 1
+    while True:
+        c = b[p]
+        p += 1
+        result |= (c & 0x7F) << shift
+        if c < 0x80:
+            return result, p
+        shift += 7
+        if shift > 63:
+            raise Fallback("varint too long")
+
+
+def message_fields(b: bytes, p: int, e: int) -> list[tuple[int, int, int, int]]:
+    """All fields of the message ``b[p:e]`` as (number, wire type, value start, value end);
+    for varints the 4th item is the decoded value instead of an end."""
+    out = []
+    while p < e:
+        key = b[p]
+        if key < 0x80:
+            p += 1
+        else:
+            key, p = read_varint(b, p)
+        fnum, wt = key >> 3, key & 7
+        if wt == WT_LEN:
+            n = b[p]
+            if n < 0x80:
+                p += 1
+            else:
+                n, p = read_varint(b, p)
+            out.append((fnum, wt, p, p + n))
+            p += n
+        elif wt == WT_VARINT:
+            v, p = read_varint(b, p)
+            out.append((fnum, wt, p, v))
+        elif wt == WT_I64:
+            out.append((fnum, wt, p, p + 8))
+            p += 8
+        elif wt == WT_I32:
+            out.append((fnum, wt, p, p + 4))
+            p += 4
+        else:
+            raise Fallback(f"wire type {wt}")
+    if p != e:
+        raise Fallback("message overruns its length")
+    return out
+
+
+def field_spans(b: bytes) -> list[tuple[int, int, int]]:
+    """Top-level fields of ``b`` as (field number, tag start, field end); raises on bad wire."""
+    out = []
+    p, e = 0, len(b)
+    while p < e:
+        start = p
+        key, p = read_varint(b, p)
+        wt = key & 7
+        if wt == WT_VARINT:
+            _v, p = read_varint(b, p)
+        elif wt == WT_LEN:
+            n, p = read_varint(b, p)
+            p += n
+        elif wt in (WT_I64, WT_I32):
+            p += 8 if wt == WT_I64 else 4
+        else:
+            raise Fallback(f"wire type {wt}")
+        if p > e:
+            raise Fallback("field overruns the message")
+        out.append((key >> 3, start, p))
+    return out
+
+
+def signed(v: int, bits: int = 64) -> int:
+    """A varint read as int32 / int64 (protobuf keeps the low ``bits`` bits, two's complement)."""
+    v &= (1 << bits) - 1
+    return v - (1 << bits) if v >= 1 << (bits - 1) else v
+
+
+def closed_enum(v: int, hi: int) -> int:
+    """A closed proto2 enum value in ``0..hi`` (others become unknown fields in upb: fall back)."""
+    if v > hi:
+        raise Fallback("enum value out of range")
+    return v
+
+
+def packed_varint_list(b: bytes, a: int, z: int) -> list[int]:
+    """The varints packed in ``b[a:z]`` (one message's field, read in Python)."""
+    out = []
+    p = a
+    while p < z:
+        v, p = read_varint(b, p)
+        out.append(v)
+    if p != z:
+        raise Fallback("packed varints overrun")
+    return out
