@@ -30,13 +30,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from womd_io import atomic_write_text
 
 VARIANTS = ("AL+G2", "AL+G12", "full")
 RADII = (5.0, 10.0, 30.0, 50.0)
@@ -68,10 +68,9 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def _save(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(
+        path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
+    )
 
 
 def _json_default(v: Any) -> Any:
@@ -289,7 +288,7 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
     from sparmodel.demo import read_parquet_scenarios
     from sparmodel.metrics import GroundTruth, TrajectoryType, object_metrics
     from sparmodel.predictions import read_predictions
-    from womd_io.scenario import ObjectType
+    from womd_io import ObjectType
 
     scenarios = read_parquet_scenarios(heldout)
     gt, targets = GroundTruth.from_scenarios(scenarios)

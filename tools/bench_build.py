@@ -32,10 +32,14 @@ import numpy as np
 from scenegraph.build import build_scene_graph
 from scenegraph.cache import build_cache, open_cache, write_shard
 from scenegraph.config import GraphConfig
-from womd_io import read_scenarios
-from womd_io.codec import decode_scenario, encode_scenario
-from womd_io.convert import convert
-from womd_io.tfrecord import iter_records, write_records
+from womd_io import (
+    convert,
+    decode_scenario,
+    encode_scenario,
+    iter_records,
+    read_scenarios,
+    write_records,
+)
 
 
 def _data_root() -> Path:
@@ -211,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"real sample not found at {sample}; skipped", file=sys.stderr)
         if args.synthetic > 0:
-            from womd_io.synthetic import generate_scenario
+            from womd_io import generate_scenario
 
             payloads = [encode_scenario(generate_scenario(s)) for s in range(args.synthetic)]
             write_records(work / "synth.tfrecord", payloads)

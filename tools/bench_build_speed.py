@@ -101,7 +101,7 @@ def child_run(src_root: Path, pq: Path, out: Path) -> dict[str, Any]:
 def bench_input(
     name: str, payloads: list[bytes], work: Path, versions: dict[str, Path], repeat: int
 ) -> dict[str, Any]:
-    from womd_io.convert import convert
+    from womd_io import convert
 
     shard = write_tfrecord(work / name / "tfrecord", payloads)
     pq = work / name / "parquet"

@@ -27,9 +27,7 @@ from scenegraph.cache import build_cache, open_cache
 from scenegraph.cache_schema import batch_to_graph
 from scenegraph.config import GraphConfig
 from scenegraph.verify import verify_caches
-from womd_io.codec import decode_scenario, encode_scenario
-from womd_io.integrity import crc32c_file
-from womd_io.tfrecord import iter_records, write_records
+from womd_io import crc32c_file, decode_scenario, encode_scenario, iter_records, write_records
 
 
 def _data_root() -> Path:

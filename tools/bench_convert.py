@@ -36,11 +36,12 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-from womd_io.codec import decode_scenario, decode_scenario_columns, decode_scenario_generic
-from womd_io.convert import convert
+from womd_io import atomic_write_text, convert, decode_scenario, iter_records, write_records
+
+# the stages of a conversion, timed one by one (internals on purpose: this tool measures them)
+from womd_io.codec import decode_scenario_columns, decode_scenario_generic
 from womd_io.proto import scenario_pb2
 from womd_io.tables import scenarios_to_tables
-from womd_io.tfrecord import iter_records, write_records
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = "womd/motion_data_one_scenario.tfrecord"
@@ -141,7 +142,7 @@ def end_to_end(shards: list[Path], repeat: int, workers: int = 1) -> dict[str, f
 _E2E_SNIPPET = """
 import json, shutil, sys, tempfile, time
 from pathlib import Path
-from womd_io.convert import convert
+from womd_io import convert
 from womd_io.proto import scenario_pb2
 src = [Path(p) for p in sys.argv[2:]]
 warm = Path(sys.argv[1])
@@ -247,7 +248,7 @@ def main() -> None:
         synth: dict[str, object] | None = None
         if args.synth_scenes > 0:
             try:
-                from womd_io.synthetic import write_synthetic_shards
+                from womd_io import write_synthetic_shards
             except ImportError as exc:  # generator not available
                 print(f"synthetic generator unavailable: {exc}")
             else:
@@ -383,9 +384,7 @@ def main() -> None:
             new = old[:a] + text + (old[z + 1 :] if z >= 0 else "")
         else:
             new = old.rstrip("\n") + "\n\n" + text
-        tmp = doc.with_suffix(".md.tmp")
-        tmp.write_text(new)
-        os.replace(tmp, doc)
+        atomic_write_text(doc, new)
         print(f"updated {doc}")
 
 

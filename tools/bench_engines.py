@@ -30,7 +30,7 @@ SAMPLE = ROOT.parent / "shared" / "data" / "womd" / "motion_data_one_scenario.tf
 
 
 def _shards(d: Path, n: int, scenes: int) -> list[Path]:
-    from womd_io.tfrecord import iter_records, write_records
+    from womd_io import iter_records, write_records
 
     payload = next(iter_records(SAMPLE)).payload
     paths = [d / f"training.tfrecord-{i:05d}-of-{n:05d}" for i in range(n)]
@@ -66,8 +66,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import fsspec
-    from womd_io.convert import convert
-    from womd_io.engine import import_ray
+    from womd_io import convert, import_ray
 
     total = args.shards * args.scenes
     tmp = Path(tempfile.mkdtemp(prefix="bench-engines-"))

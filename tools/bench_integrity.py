@@ -17,10 +17,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from womd_io.convert import convert
-from womd_io.reader import dataset_shards, read_scenarios
-from womd_io.shards import verify_dataset
-from womd_io.tfrecord import iter_records, write_records
+from womd_io import (
+    convert,
+    dataset_shards,
+    iter_records,
+    read_scenarios,
+    verify_dataset,
+    write_records,
+)
 
 
 def timed(fn: Callable[[], object], repeat: int = 3) -> float:

@@ -44,7 +44,7 @@ from bench_preprocess import write_shard as write_tfrecord
 from scenegraph.cache import build_cache
 from scenegraph.config import GraphConfig
 from sparmodel.data import SceneDataset, make_loader
-from womd_io.convert import convert
+from womd_io import convert
 
 # The paper: 64 epochs over the WOMD training split (~487k scenarios) in 21 h on one GPU.
 PAPER_SCENES, PAPER_EPOCHS, PAPER_HOURS = 487_000, 64, 21.0

@@ -59,8 +59,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from google.protobuf.internal import api_implementation
+from womd_io import iter_records, write_records
 from womd_io.proto import scenario_pb2
-from womd_io.tfrecord import iter_records, write_records
 
 SAMPLE = Path("womd") / "motion_data_one_scenario.tfrecord"
 
@@ -147,12 +147,9 @@ def real_payloads(sample: Path, n: int) -> list[bytes]:
 
 def synthetic_payloads(n: int, seed: int) -> list[bytes]:
     """Scenes ``0..n-1`` of ``seed`` (``womd`` preset), serialized as ``womd-io synth`` does."""
-    from womd_io.codec import scenario_to_proto
-    from womd_io.synthetic import generate_scenario
+    from womd_io import encode_scenario, generate_scenario
 
-    return [
-        scenario_to_proto(generate_scenario(seed, index=i)).SerializeToString() for i in range(n)
-    ]
+    return [encode_scenario(generate_scenario(seed, index=i)) for i in range(n)]
 
 
 def write_shard(folder: Path, payloads: list[bytes]) -> Path:
@@ -175,7 +172,7 @@ _TIMER = (
     "print(json.dumps({{'cpu': time.process_time() - c, 'wall': time.perf_counter() - t}}))\n"
 )
 CONVERT_TIMED = _TIMER.format(
-    imports="from womd_io.convert import convert",
+    imports="from womd_io import convert",
     call="r = convert([sys.argv[1]], sys.argv[2], workers=1, progress=False)\n"
     "assert r.exit_code == 0, r",
 )

@@ -18,7 +18,7 @@ import platform
 import time
 
 import numpy as np
-from womd_io.synthetic import SynthConfig, generate_scenario
+from womd_io import SynthConfig, generate_scenario
 
 
 def main() -> None:
@@ -56,12 +56,12 @@ def main() -> None:
     nbytes = float("nan")
     if scenes:
         try:
-            from womd_io.codec import scenario_to_proto
-        except ImportError:  # pragma: no cover - codec not present
-            scenario_to_proto = None
-        if scenario_to_proto is not None:
+            from womd_io import encode_scenario
+        except ImportError:  # pragma: no cover - protobuf not installed
+            encode_scenario = None
+        if encode_scenario is not None:
             t0 = time.perf_counter()
-            sizes = [len(scenario_to_proto(s).SerializeToString()) for s in scenes]
+            sizes = [len(encode_scenario(s)) for s in scenes]
             enc = (time.perf_counter() - t0) / len(scenes)
             nbytes = float(np.mean(sizes))
     a = np.array(rows, dtype=float)
@@ -76,9 +76,7 @@ def main() -> None:
     print(f"| wall time per scene | {1000 * wall / args.scenes:.1f} ms |")
     print(f"| CPU time per scene | {1000 * cpu / args.scenes:.1f} ms |")
     print(f"| scenes per second (wall, one process) | {args.scenes / wall:.1f} |")
-    print(
-        f"| scenario_to_proto + serialize per scene | {1000 * enc:.1f} ms ({nbytes / 1e6:.2f} MB) |"
-    )
+    print(f"| encode_scenario per scene | {1000 * enc:.1f} ms ({nbytes / 1e6:.2f} MB) |")
     print()
     print("| per scene | mean | min | p10 | median | p90 | max | total |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")

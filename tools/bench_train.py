@@ -39,7 +39,7 @@ def make_graphs(num_scenes: int, seed: int, real: str | None = None):
 
         base = [build_scene_graph(s, cfg) for s in read_tfrecord_scenarios(real)]
         return [base[i % len(base)] for i in range(num_scenes)]
-    from womd_io.synthetic import SynthConfig, generate_scenario
+    from womd_io import SynthConfig, generate_scenario
 
     syn = SynthConfig.preset("womd")
     return [
@@ -56,7 +56,7 @@ def cache_read_time(num_scenes: int, seed: int, batch_scenes: int) -> dict[str, 
     from scenegraph.cache import build_cache
     from scenegraph.config import GraphConfig
     from sparmodel.data import SceneBatchSampler, SceneDataset, make_loader
-    from womd_io.synthetic import SynthConfig, write_synthetic_shards
+    from womd_io import SynthConfig, write_synthetic_shards
 
     with tempfile.TemporaryDirectory() as tmp:
         shards = write_synthetic_shards(

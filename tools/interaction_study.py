@@ -37,7 +37,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -46,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from womd_io import atomic_write_text
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -63,7 +63,7 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
     """Scenarios, graphs and the group of every scene, training and held-out."""
     from scenegraph.build import build_scene_graph
     from scenegraph.config import GraphConfig
-    from womd_io.synthetic import ProbeConfig, SynthConfig, generate_probe, generate_scenario
+    from womd_io import ProbeConfig, SynthConfig, generate_probe, generate_scenario
 
     gcfg = GraphConfig.preset("paper")
     small = SynthConfig.preset("small")
@@ -223,7 +223,7 @@ def oracle_and_cv(part: dict[str, Any]) -> dict[str, Any]:
     """Constant velocity per group, and each probe family's oracle (one mode)."""
     from sparmodel.demo import constant_velocity_predictions
     from sparmodel.predictions import STEPS_10HZ, Predictions
-    from womd_io.synthetic import ProbeConfig, probe_oracle
+    from womd_io import ProbeConfig, probe_oracle
 
     cv = score(constant_velocity_predictions(part["scenarios"]), part)
     rows = [(p, s) for p, s in zip(part["probes"], part["scenarios"], strict=True) if p]
@@ -296,10 +296,9 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def _save(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(
+        path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
+    )
 
 
 def _json_default(v: Any) -> Any:

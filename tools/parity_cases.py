@@ -39,7 +39,7 @@ PREDICTORS = ("cv", "noisy", "oracle")
 
 def load_sources(sample: Path | None, synthetic: int) -> dict[str, list[Any]]:
     import womd_io
-    from womd_io.synthetic import generate_scenario
+    from womd_io import generate_scenario
 
     out: dict[str, list[Any]] = {}
     if sample is not None and sample.is_file():

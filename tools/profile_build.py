@@ -46,8 +46,7 @@ from bench_preprocess import write_shard as write_tfrecord
 from scenegraph.build import build_scene_graph
 from scenegraph.cache import build_cache, write_shard
 from scenegraph.config import GraphConfig
-from womd_io import read_scenarios
-from womd_io.convert import convert
+from womd_io import convert, read_scenarios
 
 # cProfile entries reported by cumulative time: (file suffix, function name) -> label
 PROFILED = {

@@ -466,9 +466,17 @@ def test_fingerprint_comes_from_the_conversion_pass(
             raise AssertionError("the source was read a second time for its fingerprint")
         return stat_only(*args, with_hash=False)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(conv, "fingerprint", no_second_pass)
-    monkeypatch.setattr(conv, "crc32c_file", no_second_pass)
     src = tmp_path / "one.tfrecord"
+    integrity = sys.modules["womd_io.integrity"]
+    crc_of = integrity.crc32c_file
+
+    def no_source_read(path: Path) -> str:  # the output tables are still hashed
+        if Path(path) == src:
+            raise AssertionError("the source was read a second time for its fingerprint")
+        return crc_of(path)
+
+    monkeypatch.setattr(conv, "fingerprint", no_second_pass)
+    monkeypatch.setattr(integrity, "crc32c_file", no_source_read)
     write_records(src, [sample_payload] * 2, compression=compression)  # type: ignore[arg-type]
     # also a truncated tail (skip mode stops reading records there; the hash covers it all)
     src.write_bytes(src.read_bytes() + b"\x00" * 5)

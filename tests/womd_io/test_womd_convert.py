@@ -16,9 +16,9 @@ import polars as pl
 import pyarrow.parquet as pq
 import pytest
 from womd_helpers import assert_scenarios_equal
-from womd_io import convert, read_scenarios, read_tfrecord_scenarios, scenario_to_proto
+from womd_io import convert, read_scenarios, read_tfrecord_scenarios
 from womd_io.atomic import temp_name
-from womd_io.codec import decode_scenario
+from womd_io.codec import decode_scenario, scenario_to_proto
 from womd_io.convert import load_manifest
 from womd_io.proto import scenario_pb2
 from womd_io.tables import SCHEMAS, TABLE_NAMES

@@ -25,7 +25,14 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 from womd_io.atomic import atomic_path
 from womd_io.errors import ExitCode, InputError, OutputError, UserError, describe_os_error
-from womd_io.integrity import IntegrityError, check_file, crc32c_file, remove_dead_temps
+from womd_io.integrity import (
+    IntegrityError,
+    check_file,
+    crc32c_file,
+    remove_dead_temps,
+    source_change,
+)
+from womd_io.integrity import source_fingerprint as integrity_source_fingerprint
 
 from scenegraph.cache_checks import CacheError, read_sealed, write_sealed
 from scenegraph.cache_schema import (
@@ -187,18 +194,14 @@ def discover_sources(
 def file_fingerprint(
     path: Path, with_hash: bool = False, recorded: dict[str, Any] | None = None
 ) -> dict[str, Any]:
-    """``{"bytes", "mtime_ns"}`` of a source file, with its ``crc32c`` when ``with_hash``.
+    """:func:`womd_io.integrity.source_fingerprint` of a source file (``crc32c`` only when
+    ``with_hash``).
 
     ``recorded``: the file's ``{"bytes", "crc32c"}`` from its womd_io shard sidecar; when the
     size matches, that CRC-32C is taken instead of reading the file once more (womd_io computed
     it from the bytes it wrote, and the build reads the file with Parquet page checksums on).
     """
-    st = path.stat()
-    out: dict[str, Any] = {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
-    if with_hash:
-        known = recorded is not None and recorded.get("bytes") == st.st_size
-        out["crc32c"] = recorded["crc32c"] if recorded is not None and known else crc32c_file(path)
-    return out
+    return integrity_source_fingerprint(path, with_hash, recorded=recorded)
 
 
 def source_fingerprint(root: Path, s: Source, with_hash: bool = False) -> dict[str, Any]:
@@ -219,12 +222,9 @@ def same_files(recorded: dict[str, Any], root: Path) -> str | None:
         f = root / rel
         if not f.exists():
             return f"source file {f} no longer exists"
-        st = f.stat()
-        if st.st_size != fp["bytes"]:
-            return f"source file {f} changed size ({fp['bytes']} -> {st.st_size} bytes)"
-        if st.st_mtime_ns != fp["mtime_ns"]:
-            if "crc32c" not in fp or crc32c_file(f) != fp["crc32c"]:
-                return f"source file {f} was modified after the cache was built"
+        change = source_change(f, fp, artifact="the cache")
+        if change is not None:
+            return change
     return None
 
 

@@ -232,11 +232,10 @@ def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device, bool]:
 
 
 def _write_metrics(path: Path, record: dict[str, Any]) -> None:
-    """Append one JSON line atomically (rewrite to a temporary file, then ``os.replace``)."""
-    old = path.read_text() if path.exists() else ""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(old + json.dumps(record, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    """Append one JSON line atomically (:func:`womd_io.atomic.atomic_append_text`)."""
+    from womd_io.atomic import atomic_append_text
+
+    atomic_append_text(path, json.dumps(record, sort_keys=True) + "\n")
 
 
 class _Progress:

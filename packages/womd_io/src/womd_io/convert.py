@@ -47,7 +47,13 @@ from womd_io.codec import DecodeError, NotAScenarioError, decode_scenario_column
 from womd_io.engine import Engine, EngineKind, import_ray
 from womd_io.engine import run as run_jobs
 from womd_io.errors import InputError, OutputError, describe_os_error
-from womd_io.integrity import Crc32c, crc32c_file, file_record, remove_dead_temps
+from womd_io.integrity import (
+    Crc32c,
+    file_record,
+    remove_dead_temps,
+    source_change,
+    source_fingerprint,
+)
 from womd_io.output import prepare_out, refuse_old_layout, select_shards, source_shard_names
 from womd_io.shards import (
     MANIFEST_NAME,
@@ -144,19 +150,8 @@ class ConvertReport:
         return sum(s.num_scenarios for s in self.shards)
 
 
-def fingerprint(path: str | os.PathLike[str], with_hash: bool = True) -> dict[str, Any]:
-    """``{"size", "mtime_ns", "crc32c"}`` of a local source file, ``{"size", "version",
-    "crc32c"}`` of a remote one (the hash only with ``with_hash``; ``version``: see
-    :func:`womd_io.storage.version_of`).
-
-    The content hash is the CRC-32C of the whole file as 8 hex digits (a change detector, not a
-    security measure). :func:`convert_shard` computes the same value while it converts.
-    """
-    p = location(path)
-    out = version_of(p)
-    if with_hash:
-        out["crc32c"] = crc32c_file(p)
-    return out
+#: the source fingerprint recorded in each shard sidecar (:mod:`womd_io.integrity`)
+fingerprint = source_fingerprint
 
 
 def load_manifest(out_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -360,7 +355,7 @@ def _convert_shard_local(
             writers.close()
             res.files = {t: {**file_record(tmp[t]), "file": f"{t}/{final[t].name}"} for t in tmp}
             res.rows = dict(writers.rows)
-            res.fingerprint = {**st, "crc32c": crc.hexdigest()}
+            res.fingerprint = source_fingerprint(src, version=st, crc32c=crc.hexdigest())
             # readers must not pair the old sidecar with the new files while they are renamed
             remove(sidecar_path(out, name))
         # leaving the ExitStack renamed the four tables into place; the sidecar commits them
@@ -397,16 +392,11 @@ def _is_done(src: Location, out: Location, name: str, on_error: str) -> dict[str
     side, problem = shard_problem(out, name, check="size")
     if side is None or side.get("status") != "done":
         return None
-    old = side.get("fingerprint", {})
-    try:
-        cur = fingerprint(src, with_hash=False)
+    same_path = side.get("source") == canonical(src)
+    try:  # a file at another path is compared by content
+        same = source_change(src, side.get("fingerprint", {}), trust_stat=same_path) is None
     except (OSError, InputError):
         return None
-    same_path = side.get("source") == canonical(src)
-    same_stat = all(old.get(k) == v for k, v in cur.items())
-    same = same_path and same_stat
-    if not same:
-        same = cur["size"] == old.get("size") and crc32c_file(src) == old.get("crc32c")
     if not same and not same_path:
         raise OutputError(
             f"{sidecar_path(out, name)}: shard {name!r} was converted from {side.get('source')}, "

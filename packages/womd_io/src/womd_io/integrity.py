@@ -7,6 +7,15 @@ Shared by ``womd-io convert`` (Parquet tables) and ``scenegraph build`` (Arrow c
   security measure.
 - :func:`file_record` / :func:`check_file`: the ``{"file", "bytes", "crc32c"}`` entry a sidecar keeps
   for each artifact file, and its verification.
+- :func:`source_fingerprint` / :func:`source_change`: the one fingerprint of a *source* file, an
+  input that an artifact was derived from (a TFRecord shard converted to Parquet, a Parquet
+  table built into a graph cache): ``{"size", "mtime_ns", "crc32c"}`` for a local file,
+  ``{"size", "version", "crc32c"}`` for a remote one. Size and ``mtime_ns`` / ``version`` are
+  the cheap test; the CRC-32C of every byte decides when they disagree (a copy, a touch). A
+  configuration digest (``GraphConfig.config_hash``, ``SynthConfig.config_hash``: SHA-256 of
+  canonical JSON) names a configuration, not a file, and is not a source fingerprint; an
+  artifact's own ``{"file", "bytes", "crc32c"}`` record (:func:`file_record`) checks our
+  outputs, not our inputs.
 - :func:`read_json` / :func:`write_json`: sidecars and manifests, read with errors naming the path,
   written atomically.
 - :func:`temp_name` / :func:`remove_dead_temps`: a temporary file's name carries the writer's host
@@ -28,13 +37,24 @@ import crc32c as _crc32c
 
 from womd_io.atomic import temp_name
 from womd_io.errors import IntegrityError
-from womd_io.storage import Location, location, name_of, open_read, read_bytes, size_of, write_bytes
+from womd_io.storage import (
+    Location,
+    location,
+    name_of,
+    open_read,
+    read_bytes,
+    size_of,
+    version_of,
+    write_bytes,
+)
 
 __all__ = [
     "Crc32c",
     "crc32c_file",
     "file_record",
     "check_file",
+    "source_fingerprint",
+    "source_change",
     "read_json",
     "write_json",
     "TempOwner",
@@ -100,6 +120,58 @@ def check_file(path: str | os.PathLike[str], record: dict[str, Any], *, full: bo
             raise IntegrityError(
                 f"{p}: CRC-32C {crc} differs from its sidecar's {record.get('crc32c')} (corrupt)"
             )
+
+
+def source_fingerprint(
+    path: str | os.PathLike[str],
+    with_hash: bool = True,
+    *,
+    version: dict[str, Any] | None = None,
+    crc32c: str | None = None,
+    recorded: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The fingerprint of a source file (local path or URL): ``{"size", "mtime_ns"}`` or
+    ``{"size", "version"}`` (:func:`womd_io.storage.version_of`), with its ``crc32c`` when
+    ``with_hash``.
+
+    Nothing is read twice: ``version`` is a ``version_of(path)`` taken already (before a
+    reading pass), ``crc32c`` the CRC-32C computed from that pass, and ``recorded`` the file's
+    ``{"bytes", "crc32c"}`` artifact record (a womd_io shard sidecar), whose CRC-32C is taken
+    when its size agrees.
+    """
+    p = location(path)
+    out = dict(version) if version is not None else version_of(p)
+    if not with_hash:
+        return out
+    if crc32c is None and recorded is not None and recorded.get("bytes") == out["size"]:
+        crc32c = recorded["crc32c"]
+    out["crc32c"] = crc32c if crc32c is not None else crc32c_file(p)
+    return out
+
+
+def source_change(
+    path: str | os.PathLike[str],
+    recorded: dict[str, Any],
+    *,
+    trust_stat: bool = True,
+    artifact: str = "its artifact",
+) -> str | None:
+    """``None`` when ``path`` still has the content its :func:`source_fingerprint`
+    ``recorded``, else one line saying how it changed.
+
+    Same size and ``mtime_ns`` / ``version``: unchanged without reading it (unless
+    ``trust_stat=False``, e.g. for a file at another path); same size only: the CRC-32C of
+    its bytes decides. Raises ``OSError`` (``FileNotFoundError``) when it cannot be read.
+    """
+    p = location(path)
+    cur = version_of(p)
+    if cur["size"] != recorded.get("size"):
+        return f"source file {p} changed size ({recorded.get('size')} -> {cur['size']} bytes)"
+    if trust_stat and all(recorded.get(k) == v for k, v in cur.items()):
+        return None
+    if recorded.get("crc32c") is not None and crc32c_file(p) == recorded["crc32c"]:
+        return None
+    return f"source file {p} was modified after {artifact} was built"
 
 
 def read_json(path: str | os.PathLike[str]) -> Any:

@@ -24,7 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, TypeVar
 
-from womd_io.atomic import atomic_write_bytes
+from womd_io.atomic import atomic_copy, atomic_write_bytes
 from womd_io.errors import InputError, OutputError, UserError
 
 __all__ = [
@@ -165,9 +165,9 @@ def write_bytes(loc: Location, data: bytes) -> Location:
 
 
 def put_file(local: Path, loc: Location) -> None:
-    """Upload (or, locally, rename) a finished local file to ``loc``."""
+    """Upload (or, locally, copy atomically) a finished local file to ``loc``."""
     if isinstance(loc, Path):
-        os.replace(local, loc)
+        atomic_copy(local, loc)
         return
     _remote(loc, True, lambda fs, p: fs.put_file(str(local), p))
 

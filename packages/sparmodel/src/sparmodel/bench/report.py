@@ -10,11 +10,10 @@ to ours; then graph-building times, scaling, FLOP/s and the targets.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
-from womd_io.atomic import atomic_write_bytes
+from womd_io.atomic import atomic_path, atomic_write_bytes
 
 from sparmodel.bench.graphs import VARIANTS
 
@@ -256,11 +255,9 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
     fig.suptitle(f"sparmodel bench ({result['options']['dtype']}) on {dev}", fontsize=10)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 

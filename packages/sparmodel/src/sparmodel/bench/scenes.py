@@ -16,7 +16,6 @@ counts are reported next to its timings.
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -28,6 +27,7 @@ from scenegraph.cache import build_cache, open_cache
 from scenegraph.collate import collate
 from scenegraph.config import GraphConfig
 from scenegraph.graph import SceneGraph
+from womd_io.atomic import atomic_write_text
 
 #: batch sizes of the paper's scalability table (Tab. "Inference scalability of SparScene")
 PAPER_SIZES: tuple[int, ...] = (1, 2, 4, 32, 80)
@@ -322,6 +322,4 @@ def _clear(d: Path) -> None:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1))
