@@ -33,6 +33,7 @@ from womd_io.integrity import (
     source_change,
 )
 from womd_io.integrity import source_fingerprint as integrity_source_fingerprint
+from womd_io.progress import ProgressBar
 
 from scenegraph.cache_checks import CacheError, read_sealed, write_sealed
 from scenegraph.cache_schema import (
@@ -489,17 +490,12 @@ def _run_jobs(
     progress: bool | Callable[[int, int], None],
 ) -> None:
     total = len(jobs)
-    bar: Any = None
-    task: Any = None
-    if progress is True:
-        from rich.progress import Progress
-
-        bar = Progress()
-        bar.start()
-        task = bar.add_task("building graph shards", total=total)
+    columns = ("[progress.description]{task.description}", "bar", "percent", "remaining")
+    bar = ProgressBar(columns, enabled=progress is True).start()
+    task = bar.add_task("building graph shards", total=total)
 
     def tick(done: int, scenes: int) -> None:
-        if bar is not None:
+        if bar.shown:
             bar.update(task, completed=done, description=f"graph shards ({scenes} scenes)")
         elif callable(progress):
             progress(done, total)
@@ -527,8 +523,7 @@ def _run_jobs(
                     scenes += fut.result()["num_scenes"]
                     tick(i + 1, scenes)
     finally:
-        if bar is not None:
-            bar.stop()
+        bar.stop()
 
 
 __all__ = [

@@ -200,7 +200,7 @@ def stats_command(
     Example: scenegraph stats data/parquet --radius 5,10,30,50 --strategy F,FFF,O,OF,OFF,OOO --scenes 20 --csv stats.csv --json stats.json --plot edges.png
     """
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from womd_io.progress import ProgressBar
 
     from scenegraph.stats import compute_stats
 
@@ -214,15 +214,9 @@ def stats_command(
     console = Console(stderr=True)
     try:
         source = iter_source(src)
-        with Progress(
-            TextColumn("[bold]stats"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.description}"),
-            console=console,
-            transient=True,
-            disable=not console.is_terminal,  # a redirected stderr gets no bar (nor its blank line)
-        ) as bar:
+        # a redirected stderr gets no bar (nor its blank line)
+        columns = ("[bold]stats", "bar", "count", "{task.description}")
+        with ProgressBar(columns, console=console, transient=True) as bar:
             task = bar.add_task("", total=scenes)
             result = compute_stats(
                 source,

@@ -48,9 +48,10 @@ from sparmodel.demo_config import (  # noqa: F401 - re-exported, the demo API
 if TYPE_CHECKING:
     import torch
     from rich.console import Console
-    from rich.progress import Progress, TaskID
+    from rich.progress import TaskID
     from scenegraph.config import GraphConfig
     from scenegraph.graph import SceneGraph
+    from womd_io.progress import ProgressBar
     from womd_io.scenario import Scenario
 
     from sparmodel.config import ModelConfig
@@ -241,28 +242,16 @@ class _Stages:
     """A rich progress display: one line per stage, plus the detail of the running one."""
 
     def __init__(self, console: Console | None, enabled: bool) -> None:
-        self.progress: Progress | None = None
+        self.progress: ProgressBar | None = None
         self.tasks: dict[str, TaskID] = {}
         self.timings: dict[str, float] = {}
         self._t0: dict[str, float] = {}
         if enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-            )
+            from womd_io.progress import ProgressBar
 
-            self.progress = Progress(
-                TextColumn("[bold blue]{task.description:<12}"),
-                BarColumn(bar_width=30),
-                MofNCompleteColumn(),
-                TimeElapsedColumn(),
-                TextColumn("{task.fields[info]}"),
-                console=console,
-                transient=False,
-            )
+            columns = ("[bold blue]{task.description:<12}", "bar:30", "count", "elapsed",
+                       "{task.fields[info]}")  # fmt: skip
+            self.progress = ProgressBar(columns, enabled=True, console=console)
 
     def __enter__(self) -> _Stages:
         if self.progress is not None:
@@ -291,13 +280,12 @@ class _Stages:
         dt = time.perf_counter() - self._t0.get(name, time.perf_counter())
         self.timings[name] = dt
         if self.progress is not None and name in self.tasks:
-            task = self.progress.tasks[self.tasks[name]]
-            self.progress.update(self.tasks[name], completed=task.total, info=info)
+            self.progress.complete(self.tasks[name], info=info)
         return dt
 
     def log(self, text: str) -> None:
         if self.progress is not None:
-            self.progress.console.log(text)
+            self.progress.log(text)
 
 
 HELDOUT_SEED_OFFSET = 1_000_003

@@ -10,7 +10,7 @@ from typing import Any, NoReturn
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from womd_io.progress import ProgressBar
 
 console = Console(stderr=True)
 
@@ -102,13 +102,8 @@ def check_graph_config(checkpoint: Path, graphs: Any, allow: bool) -> None:
 
 @contextmanager
 def _progress(total: int, what: str) -> Iterator[Any]:
-    with Progress(
-        TextColumn(f"[bold]{what}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        transient=False,
+    with ProgressBar(
+        (f"[bold]{what}", "bar", "count", "elapsed"), console=console, enabled=True
     ) as prog:
         task = prog.add_task(what, total=total)
         yield lambda n: prog.advance(task, n)

@@ -244,25 +244,11 @@ class _Progress:
     def __init__(self, enabled: bool) -> None:
         self.bar: Any = None
         if enabled:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+            from womd_io.progress import ProgressBar
 
-            self.bar = Progress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("loss {task.fields[loss]:.4f}"),
-                TextColumn("{task.fields[rate]:.1f} scenes/s"),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-            )
-            self.bar.start()
+            columns = ("[bold]{task.description}", "bar", "count", "loss {task.fields[loss]:.4f}",
+                       "{task.fields[rate]:.1f} scenes/s", "elapsed", "remaining")  # fmt: skip
+            self.bar = ProgressBar(columns, enabled=True).start()
 
     def task(self, description: str, total: int) -> Any:
         if self.bar is None:

@@ -55,6 +55,7 @@ from womd_io.integrity import (
     source_fingerprint,
 )
 from womd_io.output import prepare_out, refuse_old_layout, select_shards, source_shard_names
+from womd_io.progress import ProgressBar
 from womd_io.shards import (
     MANIFEST_NAME,
     SIDECAR_DIR,
@@ -527,40 +528,22 @@ def _write_manifest(out: Location) -> None:
 
 
 class _Progress:
-    """A rich progress bar over shards that also counts scenes (no-op when hidden)."""
+    """A progress bar over shards that also counts scenes (:class:`womd_io.progress.ProgressBar`,
+    no-op when hidden)."""
 
     def __init__(self, total: int, show: bool) -> None:
-        self.show = show
         self.n_scenes = 0
         self.t0 = time.perf_counter()
-        if not show:
-            return
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-        )
-
-        self.prog = Progress(
-            TextColumn("[bold]convert[/bold]"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("shards"),
-            TextColumn("{task.fields[scenes]} scenes, {task.fields[rate]:.1f}/s"),
-            TimeElapsedColumn(),
-            transient=False,
-            console=Console(stderr=True),  # stdout keeps the summary line alone
-        )
-        self.task = self.prog.add_task("convert", total=total, scenes=0, rate=0.0)
-        self.prog.start()
+        columns = ("[bold]convert[/bold]", "bar", "count", "shards",
+                   "{task.fields[scenes]} scenes, {task.fields[rate]:.1f}/s", "elapsed")  # fmt: skip
+        self.bar = ProgressBar(columns, enabled=show)
+        self.task = self.bar.add_task("convert", total=total, scenes=0, rate=0.0)
+        self.bar.start()
 
     def _refresh(self, advance: int = 0) -> None:
-        if self.show:
+        if self.bar.shown:
             rate = self.n_scenes / max(time.perf_counter() - self.t0, 1e-9)
-            self.prog.update(self.task, advance=advance, scenes=self.n_scenes, rate=rate)
+            self.bar.update(self.task, advance=advance, scenes=self.n_scenes, rate=rate)
 
     def scenes(self, n: int) -> None:
         """``n`` more scenes: one at a time in this process, in batches from workers."""
@@ -570,10 +553,9 @@ class _Progress:
 
     def shard_done(self, res: ShardResult) -> None:
         self._refresh(advance=1)
-        if self.show and res.status == "failed":
-            self.prog.console.print(f"[red]failed[/red] {res.error}", soft_wrap=True)  # one line
+        if res.status == "failed":
+            self.bar.print(f"[red]failed[/red] {res.error}")  # one line
 
     def close(self) -> None:
-        if self.show:
-            self._refresh()
-            self.prog.stop()
+        self._refresh()
+        self.bar.stop()
