@@ -62,6 +62,10 @@ def test_source_change(tmp_path: Path) -> None:
     f.write_bytes(b"x")
     assert source_change(f, fp) == f"source file {f} changed size (300 -> 1 bytes)"
     assert source_change(f, {"size": 1, "mtime_ns": 0}) is not None  # no CRC recorded: changed
+    old_format = {"bytes": 1, "mtime_ns": 0}
+    assert source_change(f, old_format) == (
+        f"source file {f} has a fingerprint of an older format; rebuild its artifact"
+    )
     with pytest.raises(FileNotFoundError):
         source_change(tmp_path / "gone.bin", fp)
 

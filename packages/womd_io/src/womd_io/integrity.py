@@ -165,6 +165,8 @@ def source_change(
     """
     p = location(path)
     cur = version_of(p)
+    if "size" not in recorded:  # e.g. a cache that recorded {"bytes", "mtime_ns"} before
+        return f"source file {p} has a fingerprint of an older format; rebuild {artifact}"
     if cur["size"] != recorded.get("size"):
         return f"source file {p} changed size ({recorded.get('size')} -> {cur['size']} bytes)"
     if trust_stat and all(recorded.get(k) == v for k, v in cur.items()):
