@@ -355,7 +355,8 @@ def main() -> None:
             lines.append(row)
         lines += [
             "",
-            "The fast decoder (`womd_io.codec.decode_scenario`) walks the wire format itself: the "
+            "The fast decoder (`womd_io.decode_scenario`, `womd_io.wire_decode`) walks the wire "
+            "format itself: the "
             "~7,500 `ObjectState` records of a scene are located in lockstep over all tracks (one "
             "numpy step per time step), the ~20,000 `MapPoint` records by a vectorized run scan "
             "(consecutive records of equal size are checked in one numpy step), and both are "
@@ -363,7 +364,7 @@ def main() -> None:
             "layout WOMD writes); the other fields of all map features (lane scalars, entry / "
             "exit lanes, neighbours, boundary segments, line types, stop-sign lanes) are found "
             "with per-byte field-size tables and `start + size` chains over all features at "
-            "once (`womd_io.wire`), signal lane states are decoded vectorized too. No upb call "
+            "once (`womd_io.wire_map`, `womd_io.wire`), signal lane states are decoded vectorized too. No upb call "
             "and no Python object per feature. Any layout it does not expect sends the record "
             "to upb + the field-by-field path (`decode_scenario_generic`), and the tests check "
             "the two against each other. The Parquet size of the real sample is small because "

@@ -45,21 +45,34 @@ import numpy as np
 import numpy.typing as npt
 
 from .config import SynthConfig
-from .road_network import RoadNetwork, Turn
+from .road_network import RoadNetwork
 from .signals import SignalPlan
-from .vulnerable_users import PedestrianPlan, PedestrianStepper, sample_cyclists
+from .traffic_setup import (
+    KEY,
+    LC_PERIOD,
+    ROUTE,
+    Drivers,
+    Noise,
+    Record,
+    RouteCache,
+    Routes,
+    State,
+    Tables,
+    draw_noise,
+    draw_pool,
+    initial_state,
+    lane_tables,
+)
+from .vulnerable_users import PedestrianPlan, PedestrianStepper
 
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
 B = npt.NDArray[np.bool_]
 
-ROUTE = 6  # lanes kept ahead in each route
-KEY = 1.0e4  # lane * KEY + s orders agents along lanes (lanes are shorter than KEY metres)
 YELLOW_DECEL = 3.0  # m/s^2: a vehicle stops for yellow when it can at this deceleration
 STOP_WAIT = 1.0  # s at an all-way stop line before the vehicle may go
 MAX_DECEL = 8.0
-LC_PERIOD = 5  # simulation steps between lane-change decisions (1 s)
 
 
 @dataclass(frozen=True)
@@ -99,386 +112,17 @@ def _idm(v: F64, v0: F64, gap: F64, dv: F64, a: F64, b: F64, T: F64, s0: F64) ->
     return a * (1.0 - (v / np.maximum(v0, 0.1)) ** 4 - inter)
 
 
-class _Routes:
-    def __init__(self, net: RoadNetwork, rng: np.random.Generator) -> None:
-        tab = net.table
-        self.rng = rng
-        nl = tab.num_lanes
-        # one padding row (index nl == -1 after wrap) that leads nowhere
-        self.exits = np.vstack([tab.exits, np.full((1, tab.exits.shape[1]), -1)])
-        self.cum = np.vstack([tab.exit_cum, np.zeros((1, tab.exits.shape[1]))])
-        self.nl = nl
-
-    def next(self, lane: I64) -> I64:
-        u = np.asarray(self.rng.random(lane.shape[0]))
-        j = (u[:, None] >= self.cum[lane]).sum(axis=1)
-        j = np.minimum(j, self.exits.shape[1] - 1)
-        return self.exits[lane, j]
-
-    def walk(self, start: I64) -> I64:
-        r = np.full((start.shape[0], ROUTE), -1, dtype=np.int64)
-        r[:, 0] = start
-        for k in range(1, ROUTE):
-            r[:, k] = self.next(r[:, k - 1])
-        return r
-
-
-def _place_initial(
-    net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig
-) -> tuple[I64, F64, B]:
-    """Initial agents along every lane line: (lane, s, on a rightmost lane)."""
-    tab = net.table
-    road = ~tab.is_connector
-    lanes_out: list[I64] = []
-    s_out: list[F64] = []
-    density = rng.uniform(*cfg.vehicle_density) / 1000.0
-    for line_id in np.unique(tab.line_id[road]):
-        pieces = np.flatnonzero(tab.line_id == line_id)
-        pieces = pieces[np.argsort(tab.station0[pieces])]
-        t0, t1 = tab.station0[pieces[0]], tab.station1[pieces[-1]]
-        dens = density * (1.0 if tab.arterial[pieces[0]] else cfg.local_density_factor)
-        n = int(rng.poisson(dens * (t1 - t0)))
-        if n == 0:
-            continue
-        # spaced positions: sorted uniform with a minimum spacing of 9 m
-        pos = np.sort(rng.uniform(0.0, max(t1 - t0 - 9.0 * n, 1.0), size=n)) + 9.0 * np.arange(n)
-        pos = t0 + pos[pos < t1 - t0]
-        k = np.searchsorted(tab.station0[pieces], pos, side="right") - 1
-        lane = pieces[np.clip(k, 0, pieces.size - 1)]
-        frac = (pos - tab.station0[lane]) / np.maximum(
-            tab.station1[lane] - tab.station0[lane], 1e-9
-        )
-        lanes_out.append(lane)
-        s_out.append(np.clip(frac, 0.0, 1.0) * tab.length[lane])
-    if not lanes_out:
-        return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, bool)
-    lane = np.concatenate(lanes_out)
-    return lane, np.concatenate(s_out), tab.rightmost[lane]
-
-
-@dataclass(frozen=True)
-class _Drivers:
-    """Per-agent vehicle and driver parameters, ``[N]`` each (cyclists included).
-
-    Sizes in m; ``vfac`` the personal factor on the lane's speed limit; ``a_max``, ``b_comf``,
-    ``t_head``, ``s0`` the IDM's a, b, T, s0; ``cyc_speed`` a cyclist's desired speed (inf for
-    vehicles); ``bias`` the lateral bias (-1: cyclists ride at the right of their lane).
-    """
-
-    is_cyc: B
-    length: F64
-    width: F64
-    height: F64
-    vfac: F64
-    a_max: F64
-    b_comf: F64
-    t_head: F64
-    s0: F64
-    cyc_speed: F64
-    sqrt_ab2: F64
-    half_len: F64
-    bias: F64
-
-
-@dataclass(frozen=True)
-class _Pool:
-    """The agent pool: ``n0`` initial agents (``lane0``, ``s_init``), then scheduled arrivals
-    at boundary lanes (``arr_lane``, ``arr_time`` in s)."""
-
-    lane0: I64
-    s_init: F64
-    arr_lane: I64
-    arr_time: F64
-    drivers: _Drivers
-
-    @property
-    def n0(self) -> int:
-        return int(self.lane0.shape[0])
-
-    @property
-    def n(self) -> int:
-        return self.n0 + int(self.arr_lane.shape[0])
-
-
-def _draw_pool(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig) -> _Pool:
-    """Initial agents, arrivals and every agent's parameters (the draws in a fixed order)."""
-    tab = net.table
-    lane0, s_init, right0 = _place_initial(net, rng, cfg)
-    n0 = lane0.shape[0]
-    entries = np.flatnonzero(tab.is_entry & ~tab.is_connector)
-    horizon = cfg.total_steps * cfg.dt
-    rate = rng.uniform(*cfg.arrival_rate)
-    k_arr = rng.poisson(rate * horizon, size=entries.shape[0])
-    arr_lane = np.repeat(entries, k_arr)
-    arr_time = rng.uniform(0.0, horizon, size=arr_lane.shape[0])
-    n = n0 + arr_lane.shape[0]
-    n_cyc = int(rng.integers(cfg.cyclists[0], cfg.cyclists[1] + 1))
-    is_cyc = np.zeros(n, dtype=bool)
-    cand = np.flatnonzero(right0)
-    if cand.size and n_cyc:
-        is_cyc[rng.choice(cand, size=min(n_cyc, cand.size), replace=False)] = True
-    return _Pool(lane0, s_init, arr_lane, arr_time, _draw_drivers(is_cyc, rng, cfg))
-
-
-def _uniform(rng: np.random.Generator, bounds: tuple[float, float], n: int) -> F64:
-    return rng.uniform(bounds[0], bounds[1], n)
-
-
-def _draw_drivers(is_cyc: B, rng: np.random.Generator, cfg: SynthConfig) -> _Drivers:
-    """Sizes and driver parameters of cars, trucks (slower, duller) and cyclists."""
-    n = is_cyc.shape[0]
-    truck = ~is_cyc & (rng.random(n) < cfg.truck_fraction)
-    length = np.where(truck, rng.uniform(7.5, 12.5, n), rng.uniform(4.1, 5.3, n))
-    width = np.where(truck, rng.uniform(2.4, 2.6, n), rng.uniform(1.75, 2.1, n))
-    height = np.where(truck, rng.uniform(2.8, 3.8, n), rng.uniform(1.4, 1.95, n))
-    vfac = rng.uniform(*cfg.desired_speed_factor, n) * np.where(truck, 0.9, 1.0)
-    a_max = rng.uniform(*cfg.max_accel, n) * np.where(truck, 0.6, 1.0)
-    b_comf = _uniform(rng, cfg.comfort_decel, n)
-    t_head = _uniform(rng, cfg.time_headway, n)
-    s0 = _uniform(rng, cfg.min_gap, n)
-    cyc = sample_cyclists(int(is_cyc.sum()), rng, cfg)
-    length[is_cyc], width[is_cyc], height[is_cyc] = cyc.length, cyc.width, cyc.height
-    cyc_speed = np.full(n, np.inf)
-    cyc_speed[is_cyc] = cyc.desired_speed
-    vfac[is_cyc] = 1.0
-    a_max[is_cyc], b_comf[is_cyc], t_head[is_cyc], s0[is_cyc] = 1.0, 1.5, 1.0, 1.5
-    return _Drivers(
-        is_cyc=is_cyc, length=length, width=width, height=height, vfac=vfac, a_max=a_max,
-        b_comf=b_comf, t_head=t_head, s0=s0, cyc_speed=cyc_speed,
-        sqrt_ab2=2.0 * np.sqrt(a_max * b_comf), half_len=0.5 * length,
-        bias=np.where(is_cyc, -1.0, 0.0),
-    )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class _Tables:
-    """Per-lane tables padded with one row (index ``L``, also reached as -1) that leads
-    nowhere, and the crosswalk conflict points and signal states the simulation looks up.
-
-    ``conf_s`` / ``conf_row`` ``[L + 1, 2]``: arc positions and rows of (up to two) crosswalk
-    conflict points per lane; ``red`` / ``yellow`` ``[T, L + 1]``; ``conflict`` ``[L + 1,
-    L + 1]`` crossing connectors; ``piece_key`` / ``road_piece`` the road lane pieces sorted
-    by line and station (lane changes look up the target piece).
-    """
-
-    speed_limit: F64
-    lane_len: F64
-    lane_len_r: F64
-    stop_ctrl: B
-    conf_s: F64
-    conf_row: I64
-    conflict_cw: I64
-    red: B
-    yellow: B
-    conflict: B
-    piece_key: F64
-    road_piece: I64
-    width_pad: F64
-    has_nb: B
-    cyc_off: F64
-
-    @property
-    def any_stop(self) -> bool:
-        return bool(self.stop_ctrl.any())
-
-
-def _lane_tables(net: RoadNetwork, signals: SignalPlan, steps: int) -> _Tables:
-    tab = net.table
-    nl = tab.num_lanes
-    stop_ctrl = np.zeros(nl + 1, dtype=bool)
-    for sg in net.stop_signs:
-        stop_ctrl[sg.lanes] = True
-    conf_s = np.full((nl + 1, 2), np.inf)
-    conf_row = np.zeros((nl + 1, 2), dtype=np.int64)
-    fill = np.zeros(nl + 1, dtype=np.int64)
-    for r, (ln, cs) in enumerate(zip(net.conflict_lane, net.conflict_s, strict=True)):
-        j = fill[ln]
-        if j < 2:
-            conf_s[ln, j], conf_row[ln, j] = cs, r
-            fill[ln] += 1
-    road_piece = np.flatnonzero(~tab.is_connector)
-    piece_key = tab.line_id[road_piece] * KEY + tab.station0[road_piece]
-    piece_order = np.argsort(piece_key)
-    width_pad = np.concatenate([tab.width, [3.5]])
-    return _Tables(
-        speed_limit=np.concatenate([tab.speed_limit, [30.0]]),
-        lane_len=np.concatenate([tab.length, [np.inf]]),
-        lane_len_r=np.concatenate([tab.length, [0.0]]),
-        stop_ctrl=stop_ctrl,
-        conf_s=conf_s,
-        conf_row=np.where(np.isfinite(conf_s), conf_row, net.conflict_lane.shape[0]),
-        conflict_cw=np.concatenate([net.conflict_crosswalk, [len(net.crosswalks)]]),
-        red=np.concatenate([signals.red, np.zeros((steps, 1), bool)], axis=1),
-        yellow=np.concatenate([signals.yellow, np.zeros((steps, 1), bool)], axis=1),
-        conflict=_connector_conflicts(net),
-        piece_key=piece_key[piece_order],
-        road_piece=road_piece[piece_order],
-        width_pad=width_pad,
-        has_nb=np.concatenate([(tab.left_line >= 0) | (tab.right_line >= 0), [False]]),
-        cyc_off=np.maximum(0.5 * width_pad - 0.9, 0.0),
-    )
-
-
-class _RouteCache:
-    """Per-agent arrays derived from the route, refreshed only for agents whose route changed.
-
-    ``cum`` ``[N, K]`` arc position of the start of each route lane (inf past the route's end),
-    ``lim`` ``[N, K]`` the agent's desired speed on each route lane, ``stop`` ``[N, K]`` whether
-    the lane starts at an all-way stop line, ``cw`` / ``cw_row`` ``[N, 2K]`` arc positions and
-    rows of the crosswalk conflict points on the route.
-    """
-
-    def __init__(self, n: int, k: int) -> None:
-        self.cum = np.full((n, k), np.inf)
-        self.lim = np.zeros((n, k))
-        self.stop = np.zeros((n, k), dtype=bool)
-        self.cw = np.full((n, 2 * k), np.inf)
-        self.cw_row = np.zeros((n, 2 * k), dtype=np.int64)
-        self.kidx = np.arange(k)
-
-    def refresh(self, rows: I64, route: I64, tables: _Tables, drv: _Drivers) -> None:
-        r = route[rows]
-        ln = tables.lane_len_r[r]
-        cum = np.zeros(r.shape)
-        cum[:, 1:] = np.cumsum(ln[:, :-1], axis=1)
-        self.cum[rows] = np.where(r >= 0, cum, np.inf)
-        self.lim[rows] = np.minimum(
-            drv.cyc_speed[rows, None], drv.vfac[rows, None] * tables.speed_limit[r]
-        )
-        self.stop[rows] = tables.stop_ctrl[r] & (self.kidx > 0)
-        self.cw[rows] = (cum[:, :, None] + tables.conf_s[r]).reshape(rows.shape[0], -1)
-        self.cw_row[rows] = tables.conf_row[r].reshape(rows.shape[0], -1)
-
-
-@dataclass
-class _State:
-    """The agents' state, ``[N]`` each: lane (the padding lane while inactive) and arc
-    position ``s`` on it, the route ``[N, ROUTE]``, speed; arrivals (``spawn_*``,
-    ``v_arrive``); lane-change manoeuvres (``lc_*``, the ``ghost_*`` left in the old lane);
-    all-way stops (``stop_time`` when the agent stopped at the line, ``released`` the
-    connector it may enter, -2 none)."""
-
-    lane: I64
-    s: F64
-    route: I64
-    v: F64
-    active: B
-    pending: B
-    spawn_lane: I64
-    spawn_time: F64
-    v_arrive: F64
-    lc_d0: F64  # lateral offset of the old lane centre (left positive)
-    lc_left: F64  # seconds left in the manoeuvre
-    lc_total: F64
-    ghost_lane: I64
-    ghost_off: F64
-    stop_time: F64
-    released: I64
-
-
-def _initial_state(
-    pool: _Pool, tables: _Tables, routes: _Routes, signals: SignalPlan, rng: np.random.Generator
-) -> _State:
-    n0, n, pad = pool.n0, pool.n, tables.speed_limit.shape[0] - 1
-    lane = np.full(n, pad, dtype=np.int64)
-    lane[:n0] = pool.lane0
-    spawn_lane = np.full(n, pad, dtype=np.int64)
-    spawn_lane[n0:] = pool.arr_lane
-    s = np.zeros(n)
-    s[:n0] = pool.s_init
-    route = np.full((n, ROUTE), -1, dtype=np.int64)
-    route[:n0] = routes.walk(pool.lane0)
-    drv = pool.drivers
-    v = np.zeros(n)
-    limit = tables.speed_limit[np.where(lane < pad, lane, spawn_lane)]
-    lim_spawn = np.minimum(drv.cyc_speed, drv.vfac * limit)
-    v[:n0] = lim_spawn[:n0] * rng.uniform(0.4, 1.0, n0)
-    # agents that start in front of a stop line (stop sign or red light) start slower, as if
-    # already braking for it: the speed scales with the distance to the line (full at 40 m)
-    nx = route[:n0, 1]
-    controlled = tables.stop_ctrl[nx] | signals.red[0][np.where(nx >= 0, nx, 0)] & (nx >= 0)
-    to_line = tables.lane_len_r[pool.lane0] - pool.s_init
-    v[:n0] = np.where(controlled, v[:n0] * np.clip(to_line / 40.0, 0.0, 1.0), v[:n0])
-    v_arrive = lim_spawn * rng.uniform(0.7, 1.0, n)
-    active = np.zeros(n, dtype=bool)
-    active[:n0] = True
-    spawn_time = np.full(n, np.inf)
-    spawn_time[n0:] = pool.arr_time
-    return _State(
-        lane=lane, s=s, route=route, v=v, active=active, pending=~active, spawn_lane=spawn_lane,
-        spawn_time=spawn_time, v_arrive=v_arrive, lc_d0=np.zeros(n), lc_left=np.zeros(n),
-        lc_total=np.ones(n), ghost_lane=np.full(n, -1, dtype=np.int64), ghost_off=np.zeros(n),
-        stop_time=np.full(n, np.inf), released=np.full(n, -2, dtype=np.int64),
-    )  # fmt: skip
-
-
-@dataclass(frozen=True)
-class _Noise:
-    """Random draws for the whole run, ``[U, N]`` (one row per simulation step):
-    ``dip_fac`` multiplies the desired speed (random slow-downs: a dip starting at step u lasts
-    its duration, a new one replaces it); ``lc_draw`` lane-change candidates (looked at once
-    per ``LC_PERIOD`` steps)."""
-
-    dip_fac: F64
-    lc_draw: B
-
-
-def _draw_noise(rng: np.random.Generator, cfg: SynthConfig, n_sim: int, is_cyc: B) -> _Noise:
-    n = is_cyc.shape[0]
-    dts = cfg.sim_substeps * cfg.dt
-    starts = (rng.random((n_sim, n)) < cfg.speed_dip_rate * dts) & ~is_cyc[None, :]
-    dur_steps = np.ceil(rng.uniform(*cfg.speed_dip_duration, (n_sim, n)) / dts)
-    fac = rng.uniform(*cfg.speed_dip_factor, (n_sim, n))
-    su = np.arange(n_sim)[:, None]
-    last = np.maximum.accumulate(np.where(starts, su, -1), axis=0)
-    lc_ = np.maximum(last, 0)
-    col = np.arange(n)[None, :]
-    in_dip = (last >= 0) & (su < last + dur_steps[lc_, col])
-    dip_fac = np.where(in_dip, fac[lc_, col], 1.0)
-    lc_draw = rng.random((n_sim, n)) < cfg.lane_change_rate * dts * LC_PERIOD
-    return _Noise(dip_fac, lc_draw)
-
-
-@dataclass
-class _Record:
-    """What each simulation step records, ``[U, N]`` each, and the lane changes made
-    (agent, recorded step, duration, lateral offset ``d0``)."""
-
-    lane: I64
-    next_lane: I64
-    s: F64
-    v: F64
-    accel: F64
-    leader: I64
-    gap: F64
-    events: list[tuple[int, int, float, float]]
-    lane_changes: int = 0
-
-    @staticmethod
-    def empty(n_sim: int, n: int, pad: int) -> _Record:
-        return _Record(
-            lane=np.full((n_sim, n), pad, dtype=np.int64),
-            next_lane=np.full((n_sim, n), pad, dtype=np.int64),
-            s=np.zeros((n_sim, n)),
-            v=np.zeros((n_sim, n)),
-            accel=np.zeros((n_sim, n)),
-            leader=np.full((n_sim, n), -1, dtype=np.int64),
-            gap=np.full((n_sim, n), np.inf),
-            events=[],
-        )
-
-
 @dataclass(frozen=True)
 class _Sim:
     """What stays fixed during a run."""
 
     net: RoadNetwork
     cfg: SynthConfig
-    tables: _Tables
-    drivers: _Drivers
-    routes: _Routes
+    tables: Tables
+    drivers: Drivers
+    routes: Routes
     walkers: PedestrianStepper
-    cache: _RouteCache
+    cache: RouteCache
     rng: np.random.Generator
 
     @property
@@ -518,17 +162,17 @@ def simulate_traffic(
     padding lane. The random draws happen in a fixed order (same seed, same bytes).
     """
     steps = cfg.total_steps
-    routes = _Routes(net, rng)
-    pool = _draw_pool(net, rng, cfg)
-    tables = _lane_tables(net, signals, steps)
+    routes = Routes(net, rng)
+    pool = draw_pool(net, rng, cfg)
+    tables = lane_tables(net, signals, steps)
     walkers = PedestrianStepper(peds, net, signals)
-    st = _initial_state(pool, tables, routes, signals, rng)
-    cache = _RouteCache(pool.n, ROUTE)
+    st = initial_state(pool, tables, routes, signals, rng)
+    cache = RouteCache(pool.n, ROUTE)
     cache.refresh(np.arange(pool.n0), st.route, tables, pool.drivers)
     n_sim = -(-steps // cfg.sim_substeps)
-    noise = _draw_noise(rng, cfg, n_sim, pool.drivers.is_cyc)
+    noise = draw_noise(rng, cfg, n_sim, pool.drivers.is_cyc)
     sim = _Sim(net, cfg, tables, pool.drivers, routes, walkers, cache, rng)
-    rec = _Record.empty(n_sim, pool.n, sim.pad)
+    rec = Record.empty(n_sim, pool.n, sim.pad)
     ped_prog = np.zeros((steps, peds.num))
     for u in range(n_sim):
         _simulation_step(sim, st, rec, noise, ped_prog, u)
@@ -536,7 +180,7 @@ def simulate_traffic(
 
 
 def _simulation_step(
-    sim: _Sim, st: _State, rec: _Record, noise: _Noise, ped_prog: F64, u: int
+    sim: _Sim, st: State, rec: Record, noise: Noise, ped_prog: F64, u: int
 ) -> None:
     """Advance everything by one simulation step ``u`` (``sim_substeps`` recorded steps)."""
     t = u * sim.cfg.sim_substeps  # recorded step at the start of this simulation step
@@ -556,7 +200,7 @@ def _simulation_step(
     _advance(sim, st, acc)
 
 
-def _arrivals(sim: _Sim, st: _State, now: float) -> None:
+def _arrivals(sim: _Sim, st: State, now: float) -> None:
     """Activate pending agents whose arrival time has come and whose lane start is clear
     (one per lane and step)."""
     due = st.pending & (st.spawn_time <= now)
@@ -574,7 +218,7 @@ def _arrivals(sim: _Sim, st: _State, now: float) -> None:
         sim.cache.refresh(go, st.route, sim.tables, sim.drivers)
 
 
-def _leaders(sim: _Sim, st: _State) -> _Leaders:
+def _leaders(sim: _Sim, st: State) -> _Leaders:
     """Sort agents (and lane-change ghosts) along lanes; each agent's leader is the next one
     on its lane, else the first one on the next lanes of its route."""
     lane, s, pad = st.lane, st.s, sim.pad
@@ -613,7 +257,7 @@ def _leaders(sim: _Sim, st: _State) -> _Leaders:
     return _Leaders(skey, s_lane, s_s, s_idx, lead, gap, st.v - st.v[la])
 
 
-def _desired_speed(sim: _Sim, st: _State, dip_fac: F64) -> tuple[F64, F64]:
+def _desired_speed(sim: _Sim, st: State, dip_fac: F64) -> tuple[F64, F64]:
     """(``[N, K-1]`` distance to the start of each next route lane, ``[N]`` desired speed):
     the lane's, lowered ahead of slower lanes so that the agent can brake to them at ``b``."""
     cache, b_comf = sim.cache, sim.drivers.b_comf
@@ -623,7 +267,7 @@ def _desired_speed(sim: _Sim, st: _State, dip_fac: F64) -> tuple[F64, F64]:
     return d_line, np.maximum(v0 * dip_fac, 0.1)
 
 
-def _obstacles(sim: _Sim, st: _State, t: int, d_line: F64) -> tuple[F64, F64, F64, F64]:
+def _obstacles(sim: _Sim, st: State, t: int, d_line: F64) -> tuple[F64, F64, F64, F64]:
     """The gap to the nearest standing obstacle (red / yellow light, stop line, pedestrian on a
     crosswalk ahead), ``[N]``; also each agent's distance to the crosswalk conflict points
     ``[N, 2K]`` and the pedestrians' positions and headings (for their step)."""
@@ -648,7 +292,7 @@ def _obstacles(sim: _Sim, st: _State, t: int, d_line: F64) -> tuple[F64, F64, F6
     return np.minimum(obst, d_cw - cw_half - 1.5) + sim.drivers.s0, d_front, ped_pos, ped_hdg
 
 
-def _acceleration(drv: _Drivers, v: F64, ld: _Leaders, v0: F64, gap_obs: F64) -> F64:
+def _acceleration(drv: Drivers, v: F64, ld: _Leaders, v0: F64, gap_obs: F64) -> F64:
     """IDM with the stronger of the leader and obstacle interaction terms (an infinite gap
     gives a zero term); the free-road term is bounded below by ``-b``."""
     s_l = drv.s0 + np.maximum(0.0, v * (drv.t_head + ld.dv / drv.sqrt_ab2))
@@ -659,7 +303,7 @@ def _acceleration(drv: _Drivers, v: F64, ld: _Leaders, v0: F64, gap_obs: F64) ->
     return np.clip(free - drv.a_max * inter, -MAX_DECEL, drv.a_max)
 
 
-def _all_way_stops(sim: _Sim, st: _State, d_line: F64, now: float) -> None:
+def _all_way_stops(sim: _Sim, st: State, d_line: F64, now: float) -> None:
     """Register agents stopped at an all-way stop line; release them first come first served
     onto connectors that conflict with none that is occupied or released."""
     tab, stop_ctrl, pad = sim.net.table, sim.tables.stop_ctrl, sim.pad
@@ -684,7 +328,7 @@ def _all_way_stops(sim: _Sim, st: _State, d_line: F64, now: float) -> None:
 
 
 def _walk(
-    sim: _Sim, st: _State, d_front: F64, ped_pos: F64, ped_hdg: F64, t: int, ped_prog: F64
+    sim: _Sim, st: State, d_front: F64, ped_pos: F64, ped_hdg: F64, t: int, ped_prog: F64
 ) -> None:
     """Step the pedestrians: they wait at the kerb while a vehicle is on the crosswalk or
     less than 2 s from it (the inactive agents' route caches are stale: masked out)."""
@@ -704,7 +348,7 @@ def _walk(
 
 
 def _discretionary_lane_changes(
-    sim: _Sim, st: _State, rec: _Record, ld: _Leaders, acc: F64, draw: B, t: int
+    sim: _Sim, st: State, rec: Record, ld: _Leaders, acc: F64, draw: B, t: int
 ) -> None:
     """Lane changes of this step's candidates (few per step); redraw the changers' routes."""
     lc_cand = np.flatnonzero(
@@ -724,7 +368,7 @@ def _discretionary_lane_changes(
         rec.lane_changes += int(sel.size)
 
 
-def _advance(sim: _Sim, st: _State, acc: F64) -> None:
+def _advance(sim: _Sim, st: State, acc: F64) -> None:
     """Integrate (ballistic, constant acceleration) and move agents past a lane's end onto
     the next lane of their route; agents leaving the map become inactive."""
     dts, lane_len, pad = sim.dts, sim.tables.lane_len, sim.pad
@@ -755,7 +399,7 @@ def _advance(sim: _Sim, st: _State, acc: F64) -> None:
         over = over[s[over] >= lane_len[lane[over]]]
 
 
-def _recorded_states(sim: _Sim, rec: _Record) -> TrafficSim:
+def _recorded_states(sim: _Sim, rec: Record) -> TrafficSim:
     """The recorded 10 Hz states inside each simulation step (constant acceleration), then
     positions and headings of all of them at once."""
     dt, steps, pad = sim.cfg.dt, sim.cfg.total_steps, sim.pad
@@ -790,7 +434,7 @@ def _recorded_states(sim: _Sim, rec: _Record) -> TrafficSim:
 
 
 def _poses(
-    sim: _Sim, rec: _Record, out_lane: I64, out_s: F64, out_v: F64, valid: B
+    sim: _Sim, rec: Record, out_lane: I64, out_s: F64, out_v: F64, valid: B
 ) -> tuple[F64, F64, F64]:
     """``xy`` ``[T, N, 2]``, heading ``[T, N]`` and velocity ``[T, N, 2]`` of every recorded
     state: the lane's centre line, shifted sideways by lane-change blends (smoothstep) and the
@@ -822,7 +466,7 @@ def _poses(
     return xy, hdg, vel
 
 
-def _lane_changes(cand: I64, acc: F64, sim: _Sim, st: _State, ld: _Leaders) -> I64:
+def _lane_changes(cand: I64, acc: F64, sim: _Sim, st: State, ld: _Leaders) -> I64:
     """MOBIL-style discretionary lane changes of the candidates (state updated in place):
     a change is made when the IDM acceleration on the target lane beats the current one by
     0.3 m/s^2 (politeness 0.2) and the new follower need not brake harder than 3 m/s^2.
@@ -851,7 +495,7 @@ def _lane_changes(cand: I64, acc: F64, sim: _Sim, st: _State, ld: _Leaders) -> I
     return sel
 
 
-def _target_positions(sim: _Sim, st: _State, cand: I64, go_left: B) -> tuple[B, I64, F64, B]:
+def _target_positions(sim: _Sim, st: State, cand: I64, go_left: B) -> tuple[B, I64, F64, B]:
     """The side (left where only the left neighbour exists, right where only the right one,
     else ``go_left``), the target lane piece at the same station and the arc position on it
     of every candidate, and whether that piece exists and does not end within 3 m."""
@@ -873,7 +517,7 @@ def _target_positions(sim: _Sim, st: _State, cand: I64, go_left: B) -> tuple[B, 
 
 
 def _target_accelerations(
-    sim: _Sim, st: _State, ld: _Leaders, cand: I64, tl: I64, ts: F64
+    sim: _Sim, st: State, ld: _Leaders, cand: I64, tl: I64, ts: F64
 ) -> tuple[F64, F64, B]:
     """IDM accelerations of the candidates and of their new followers after a change to
     ``tl`` at ``ts`` (leader and follower on the same lane piece only), and whether the
@@ -898,30 +542,3 @@ def _target_accelerations(
     af_new = np.where(has_f, af_new, 0.0)
     safe = (gap_l > 2.0) & (gap_f > 2.0) & (af_new > -3.0)
     return a_new, af_new, safe
-
-
-def _connector_conflicts(net: RoadNetwork) -> B:
-    """``[L + 1, L + 1]``: do two connector lanes of one intersection cross or merge.
-
-    Right-hand traffic: connectors from the same approach never conflict; from opposite
-    approaches only a left turn conflicts with the other's straight or right; from
-    perpendicular approaches everything conflicts except two right turns.
-    """
-    tab = net.table
-    nl = tab.num_lanes
-    out = np.zeros((nl + 1, nl + 1), dtype=bool)
-    for it in net.intersections:
-        c = np.array(it.connectors, dtype=np.int64)
-        if c.size == 0:
-            continue
-        leg = np.array([net.lanes[i].approach_leg for i in c])
-        turn = tab.turn[c]
-        rel = (leg[:, None] - leg[None, :]) % 4
-        left = turn == Turn.LEFT
-        right = turn == Turn.RIGHT
-        opposite = rel == 2
-        perp = (rel == 1) | (rel == 3)
-        opp_conf = opposite & (left[:, None] ^ left[None, :])
-        perp_conf = perp & ~(right[:, None] & right[None, :])
-        out[np.ix_(c, c)] = opp_conf | perp_conf
-    return out
