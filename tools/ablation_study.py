@@ -176,20 +176,19 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import torch
-    from scenegraph.collate import collate
-    from scenegraph.config import GraphConfig
-    from scenegraph.stats import COLUMNS, edge_counts
-    from sparmodel.config import ModelConfig
-    from sparmodel.demo import (
+    from scenegraph import EDGE_COUNT_COLUMNS, GraphConfig, collate, edge_counts
+    from sparmodel import (
         BudgetConfig,
+        ModelConfig,
         convert_shards,
+        evaluate_constant_velocity,
+        evaluate_predictions,
         load_graphs,
         predict_all,
         read_parquet_scenarios,
         synthesise_split,
         train_for_budget,
     )
-    from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -234,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
             ekey = f"r={radius:g}|{strategy}"
             if ekey not in data["edges"]:
                 counts = edge_counts(collate(g_he)).mean(axis=0)
-                data["edges"][ekey] = {c: float(v) for c, v in zip(COLUMNS, counts, strict=True)}
+                data["edges"][ekey] = {
+                    c: float(v) for c, v in zip(EDGE_COUNT_COLUMNS, counts, strict=True)
+                }
                 _save(args.out, data)
             print(f"graphs {gcfg.describe()}: {time.perf_counter() - t0:.0f} s", flush=True)
             graphs[key] = (g_tr, g_he)
@@ -258,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
         preds = predict_all(model, g_he, 8)
         mm = evaluate_predictions(preds, scenarios, with_map=False)
         if args.save_predictions is not None:
-            from sparmodel.predictions import write_predictions
+            from sparmodel import write_predictions
 
             name = key.replace("|", "_").replace("=", "").replace("+", "")
             write_predictions(args.save_predictions / f"{name}.parquet", preds)
@@ -285,10 +286,14 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
     """minFDE@8s of the vehicles of every saved predictions file, split by the WOMD trajectory
     type of the ground truth and by how far constant velocity misses (a proxy for how much the
     object's future depends on the map and on other agents: braking, queues, turns)."""
-    from sparmodel.baselines_cv import constant_velocity_scenario
-    from sparmodel.demo import read_parquet_scenarios
-    from sparmodel.metrics import GroundTruth, TrajectoryType, object_metrics
-    from sparmodel.predictions import read_predictions
+    from sparmodel import (
+        GroundTruth,
+        TrajectoryType,
+        constant_velocity_scenario,
+        object_metrics,
+        read_parquet_scenarios,
+        read_predictions,
+    )
     from womd_io.scenario import ObjectType
 
     scenarios = read_parquet_scenarios(heldout)

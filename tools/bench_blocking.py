@@ -21,7 +21,7 @@ import torch
 
 
 def parse_config(text: str):
-    from sparmodel.blocking import BLOCKING_PRESETS, Blocking
+    from sparmodel import BLOCKING_PRESETS, Blocking
 
     if text in BLOCKING_PRESETS:
         return Blocking.preset(text)
@@ -43,10 +43,11 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    from sparmodel.batch import GraphBatch
-    from sparmodel.bench.models import ModelSpec, build_model
-    from sparmodel.bench.scenes import (
+    from sparmodel import GraphBatch
+    from sparmodel.bench import (
+        ModelSpec,
         SceneSource,
+        build_model,
         make_batches,
         open_pool,
         order_typical,

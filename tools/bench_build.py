@@ -29,9 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scenegraph.build import build_scene_graph
-from scenegraph.cache import build_cache, open_cache, write_shard
-from scenegraph.config import GraphConfig
+from scenegraph import GraphConfig, build_cache, build_scene_graph, open_cache, write_shard
 from womd_io import read_scenarios
 from womd_io.codec import decode_scenario, encode_scenario
 from womd_io.convert import convert

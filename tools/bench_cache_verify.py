@@ -23,10 +23,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from scenegraph.cache import build_cache, open_cache
-from scenegraph.cache_schema import batch_to_graph
-from scenegraph.config import GraphConfig
-from scenegraph.verify import verify_caches
+from scenegraph import (
+    GraphConfig,
+    batch_to_graph,
+    build_cache,
+    open_cache,
+    open_shard_file,
+    verify_caches,
+)
 from womd_io.codec import decode_scenario, encode_scenario
 from womd_io.integrity import crc32c_file
 from womd_io.tfrecord import iter_records, write_records
@@ -85,10 +89,14 @@ def run(shards: int, scenes: int, work: Path) -> dict[str, Any]:
     wall, cpu = _best(lambda: [opened[i] for i in range(n)])
     out["read_checked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}
 
+    # the same decode as opened[i] without the per-scene checks, through the documented layout
+    # (docs/formats.md: trailing shapes in the schema metadata)
+    readers = [open_shard_file(f) for f in files]
+    shapes = json.loads(readers[0].schema.metadata[b"shapes"])
+
     def unchecked() -> None:
         for i in range(n):
-            shard = i // scenes
-            batch_to_graph(opened._reader(shard).get_batch(i % scenes), opened._shapes)
+            batch_to_graph(readers[i // scenes].get_batch(i % scenes), shapes)
 
     wall, cpu = _best(unchecked)
     out["read_unchecked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}

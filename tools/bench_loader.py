@@ -41,9 +41,8 @@ import numpy as np
 import torch
 from bench_preprocess import SAMPLE, _data_root, cpu_model, real_payloads, synthetic_payloads
 from bench_preprocess import write_shard as write_tfrecord
-from scenegraph.cache import build_cache
-from scenegraph.config import GraphConfig
-from sparmodel.data import SceneDataset, make_loader
+from scenegraph import GraphConfig, build_cache
+from sparmodel import SceneDataset, make_loader
 from womd_io.convert import convert
 
 # The paper: 64 epochs over the WOMD training split (~487k scenarios) in 21 h on one GPU.

@@ -14,9 +14,18 @@ import time
 from pathlib import Path
 
 import numpy as np
-from sparmodel.metrics import GroundTruth, aggregate, object_metrics
-from sparmodel.predictions import STEPS_10HZ, Predictions, read_predictions, write_predictions
-from sparmodel.submission import SubmissionHeader, read_submission, write_submission
+from sparmodel import (
+    STEPS_10HZ,
+    GroundTruth,
+    Predictions,
+    SubmissionHeader,
+    aggregate,
+    object_metrics,
+    read_predictions,
+    read_submission,
+    write_predictions,
+    write_submission,
+)
 
 
 def make(scenes: int, tracks: int, targets: int, seed: int = 0):

@@ -30,8 +30,7 @@ EPOCHS = 64
 def make_graphs(num_scenes: int, seed: int, real: str | None = None):
     """``num_scenes`` graphs: synthetic scenes, or the real WOMD scenario(s) of ``real``
     repeated (a fixed input, unaffected by changes to the generator)."""
-    from scenegraph.build import build_scene_graph
-    from scenegraph.config import GraphConfig
+    from scenegraph import GraphConfig, build_scene_graph
 
     cfg = GraphConfig.preset("paper")
     if real is not None:
@@ -53,9 +52,8 @@ def cache_read_time(num_scenes: int, seed: int, batch_scenes: int) -> dict[str, 
     import tempfile
     from pathlib import Path
 
-    from scenegraph.cache import build_cache
-    from scenegraph.config import GraphConfig
-    from sparmodel.data import SceneBatchSampler, SceneDataset, make_loader
+    from scenegraph import GraphConfig, build_cache
+    from sparmodel import SceneBatchSampler, SceneDataset, make_loader
     from womd_io.synthetic import SynthConfig, write_synthetic_shards
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -98,11 +96,15 @@ def bench_preset(
     amp: bool,
     blocking: str = "auto",
 ) -> dict[str, float]:
-    from sparmodel.blocking import Blocking
-    from sparmodel.config import ModelConfig
-    from sparmodel.data import collate_scenes
-    from sparmodel.model import SparSceneModel, count_parameters
-    from sparmodel.train import make_optimizer, train_step
+    from sparmodel import (
+        Blocking,
+        ModelConfig,
+        SparSceneModel,
+        collate_scenes,
+        count_parameters,
+        make_optimizer,
+        train_step,
+    )
 
     torch.manual_seed(0)
     cfg = ModelConfig.preset(preset)
@@ -153,7 +155,7 @@ def bench_preset(
 
 
 def main() -> None:
-    from sparmodel.blocking import BLOCKING_CHOICES
+    from sparmodel import BLOCKING_CHOICES
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["cpu-small", "paper"])

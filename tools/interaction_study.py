@@ -61,8 +61,7 @@ _DATA: dict[str, Any] = {}
 
 def build_split(args: argparse.Namespace) -> dict[str, Any]:
     """Scenarios, graphs and the group of every scene, training and held-out."""
-    from scenegraph.build import build_scene_graph
-    from scenegraph.config import GraphConfig
+    from scenegraph import GraphConfig, build_scene_graph
     from womd_io.synthetic import ProbeConfig, SynthConfig, generate_probe, generate_scenario
 
     gcfg = GraphConfig.preset("paper")
@@ -95,7 +94,7 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
 
 def _without(graphs: list[Any], relation: str) -> list[Any]:
     """The graphs with no edge of ``relation`` (its stage then passes its input on)."""
-    from scenegraph.graph import Relation
+    from scenegraph import Relation
 
     out = []
     for g in graphs:
@@ -111,7 +110,7 @@ def _without(graphs: list[Any], relation: str) -> list[Any]:
 
 
 def _subset(preds: Any, keep: set[str]) -> Any:
-    from sparmodel.predictions import Predictions
+    from sparmodel import Predictions
 
     idx = [k for k, s in enumerate(preds.scenario_id) if s in keep]
     return Predictions(
@@ -125,7 +124,7 @@ def _subset(preds: Any, keep: set[str]) -> Any:
 
 def score(preds: Any, part: dict[str, Any]) -> dict[str, Any]:
     """minADE / minFDE / miss rate at 8 s per group and overall (type-averaged, WOMD)."""
-    from sparmodel.evaluate import evaluate_predictions
+    from sparmodel import evaluate_predictions
 
     out: dict[str, Any] = {}
     scns, groups = part["scenarios"], part["groups"]
@@ -186,8 +185,7 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
     """Per probe family: mean share of the gradient norm of the probe agent's mean endpoint
     w.r.t. the agent inputs (history, size) on the key agent, the probe agent and the rest
     (one scene at a time; an occluded key agent reaches the probe agent through TiL only)."""
-    from sparmodel.batch import GraphBatch
-    from sparmodel.blocking import Blocking
+    from sparmodel import Blocking, GraphBatch
 
     model.blocking = Blocking.preset("none")
     out: dict[str, dict[str, float]] = {}
@@ -221,8 +219,7 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
 
 def oracle_and_cv(part: dict[str, Any]) -> dict[str, Any]:
     """Constant velocity per group, and each probe family's oracle (one mode)."""
-    from sparmodel.demo import constant_velocity_predictions
-    from sparmodel.predictions import STEPS_10HZ, Predictions
+    from sparmodel import STEPS_10HZ, Predictions, constant_velocity_predictions
     from womd_io.synthetic import ProbeConfig, probe_oracle
 
     cv = score(constant_velocity_predictions(part["scenarios"]), part)
@@ -248,7 +245,7 @@ def run_key(run: str, seed: int) -> str:
 
 
 def _model_config(run: str, preset: str) -> Any:
-    from sparmodel.config import ModelConfig
+    from sparmodel import ModelConfig
 
     variant, _, param = run.partition(":")
     return ModelConfig.preset(preset, variant=variant, trajectory_param=param or "positions")
@@ -257,7 +254,7 @@ def _model_config(run: str, preset: str) -> Any:
 def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, preset: str) -> dict:
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
-    from sparmodel.demo import BudgetConfig, predict_all, train_for_budget
+    from sparmodel import BudgetConfig, predict_all, train_for_budget
 
     torch.set_num_threads(1)
     tr, he = _DATA["train"], _DATA["heldout"]

@@ -21,14 +21,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sparmodel.baselines_cv import constant_velocity_scenario
-from sparmodel.interactive import joint_from_marginal
-from sparmodel.metrics import (
+from sparmodel import (
     EVAL_TYPES,
     GroundTruth,
     MetricsConfig,
     aggregate,
+    constant_velocity_scenario,
     group_metrics,
+    joint_from_marginal,
 )
 
 CFG = MetricsConfig()

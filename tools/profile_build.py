@@ -43,9 +43,7 @@ from typing import Any
 import pyarrow.parquet as pq
 from bench_preprocess import SAMPLE, _data_root, cpu_model, real_payloads, synthetic_payloads
 from bench_preprocess import write_shard as write_tfrecord
-from scenegraph.build import build_scene_graph
-from scenegraph.cache import build_cache, write_shard
-from scenegraph.config import GraphConfig
+from scenegraph import GraphConfig, build_cache, build_scene_graph, write_shard
 from womd_io import read_scenarios
 from womd_io.convert import convert
 

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 from rich.console import Console
-from scenegraph.stats import COLUMNS, EdgeStats, Setting, compute_stats, edge_counts, sweep_settings
+from scenegraph.stats import EDGE_COUNT_COLUMNS, EdgeStats, Setting, compute_stats, edge_counts, sweep_settings
 from sg_scenes import Agent, Lane, make_scenario, straight
 from test_baselines_helpers import make_graph
 
@@ -27,7 +27,7 @@ def chain_scene(scenario_id: str = "chain"):
 
 
 def col(name: str) -> int:
-    return COLUMNS.index(name)
+    return EDGE_COUNT_COLUMNS.index(name)
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,7 @@ def test_edge_counts_on_a_collated_graph() -> None:
         },
     )
     c = edge_counts(g)
-    assert c.shape == (2, len(COLUMNS))
+    assert c.shape == (2, len(EDGE_COUNT_COLUMNS))
     np.testing.assert_array_equal(c[:, col("agents")], [2, 2])
     np.testing.assert_array_equal(c[:, col("visible")], [2, 1])
     np.testing.assert_array_equal(c[:, col("lanes")], [1, 2])
@@ -142,7 +142,7 @@ def test_outputs_csv_json_table(chain_stats: EdgeStats, tmp_path) -> None:
     assert got[1]["setting"] == "sparse r=2 FF" and float(got[1]["L2A_mean"]) == 4
     assert got[1]["l2a_radius"] == "" and float(got[1]["radius"]) == 2.0
     j = json.loads(chain_stats.to_json(tmp_path / "s.json").read_text())
-    assert j["scenes"] == 1 and j["scenario_ids"] == ["chain"] and j["columns"] == list(COLUMNS)
+    assert j["scenes"] == 1 and j["scenario_ids"] == ["chain"] and j["columns"] == list(EDGE_COUNT_COLUMNS)
     assert j["summary"][1]["A2A_max"] == 1
     assert j["per_scene"][1]["counts"][0][col("L2A")] == 4
     assert not list(tmp_path.glob(".*"))  # no temp files left behind
@@ -176,6 +176,6 @@ def test_plots_write_pngs(chain_stats: EdgeStats, tmp_path) -> None:
 
 def test_stats_shape_validation() -> None:
     with pytest.raises(ValueError, match="EdgeStats.counts must have shape"):
-        EdgeStats((Setting("dense"),), ("a",), np.zeros((1, 2, len(COLUMNS))))
-    empty = EdgeStats((Setting("dense"),), (), np.zeros((1, 0, len(COLUMNS))))
+        EdgeStats((Setting("dense"),), ("a",), np.zeros((1, 2, len(EDGE_COUNT_COLUMNS))))
+    empty = EdgeStats((Setting("dense"),), (), np.zeros((1, 0, len(EDGE_COUNT_COLUMNS))))
     assert math.isnan(empty.mean()[0, 0]) and empty.rows()[0]["L2A_mean"] is None

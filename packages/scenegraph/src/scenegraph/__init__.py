@@ -20,4 +20,103 @@ Modules (one concept each)::
     verify     verify_caches (`scenegraph verify`: CRC-32C and structure of every shard)
     export     to_scipy, to_networkx, to_pyg
     cli        the `scenegraph` command (build, verify; stats and draw from inspect_commands)
+
+Public API (``from scenegraph import ...``; everything else is internal)::
+
+    GraphConfig, build_scene_graph, SceneInput, SceneGraph, AgentNodes, LaneNodes, Relation,
+    EdgeKind, RELATIONS, collate, build_cache, write_shard, open_cache, GraphCache, CacheError,
+    OnError, open_shard_file, batch_to_graph, read_manifest, SCHEMA_VERSION, verify_caches,
+    VerifyReport, to_scipy, to_networkx, to_pyg, edge_counts, EDGE_COUNT_COLUMNS, compute_stats,
+    EdgeStats, Setting
+
+Names are imported on first use (PEP 562), so ``import scenegraph`` loads neither numpy nor
+pyarrow (and never torch). ``scenegraph.collate`` is the function even once the submodule of
+that name is loaded; ``import scenegraph.collate as m`` therefore binds the function too (use
+``importlib.import_module`` for the module).
 """
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from womd_io.lazy import export_lazily
+
+if TYPE_CHECKING:
+    from scenegraph.build import build_scene_graph
+    from scenegraph.cache import (
+        SCHEMA_VERSION,
+        CacheError,
+        GraphCache,
+        OnError,
+        batch_to_graph,
+        build_cache,
+        open_cache,
+        open_shard_file,
+        read_manifest,
+        write_shard,
+    )
+    from scenegraph.collate import collate
+    from scenegraph.config import GraphConfig
+    from scenegraph.export import to_networkx, to_pyg, to_scipy
+    from scenegraph.graph import RELATIONS, AgentNodes, EdgeKind, LaneNodes, Relation, SceneGraph
+    from scenegraph.scene_input import SceneInput
+    from scenegraph.stats import EDGE_COUNT_COLUMNS, EdgeStats, Setting, compute_stats, edge_counts
+    from scenegraph.verify import VerifyReport, verify_caches
+
+#: public name -> defining module
+_EXPORTS = {
+    "build_scene_graph": "scenegraph.build",
+    **dict.fromkeys(
+        ("SCHEMA_VERSION", "CacheError", "GraphCache", "OnError", "batch_to_graph",
+         "build_cache", "open_cache", "open_shard_file", "read_manifest", "write_shard"),
+        "scenegraph.cache",
+    ),
+    "collate": "scenegraph.collate",
+    "GraphConfig": "scenegraph.config",
+    **dict.fromkeys(("to_networkx", "to_pyg", "to_scipy"), "scenegraph.export"),
+    **dict.fromkeys(
+        ("RELATIONS", "AgentNodes", "EdgeKind", "LaneNodes", "Relation", "SceneGraph"),
+        "scenegraph.graph",
+    ),
+    "SceneInput": "scenegraph.scene_input",
+    **dict.fromkeys(
+        ("EDGE_COUNT_COLUMNS", "EdgeStats", "Setting", "compute_stats", "edge_counts"),
+        "scenegraph.stats",
+    ),
+    **dict.fromkeys(("VerifyReport", "verify_caches"), "scenegraph.verify"),
+}  # fmt: skip
+
+export_lazily(__name__, _EXPORTS)
+
+__all__ = [
+    "EDGE_COUNT_COLUMNS",
+    "RELATIONS",
+    "SCHEMA_VERSION",
+    "AgentNodes",
+    "CacheError",
+    "EdgeKind",
+    "EdgeStats",
+    "GraphCache",
+    "GraphConfig",
+    "LaneNodes",
+    "OnError",
+    "Relation",
+    "SceneGraph",
+    "SceneInput",
+    "Setting",
+    "VerifyReport",
+    "batch_to_graph",
+    "build_cache",
+    "build_scene_graph",
+    "collate",
+    "compute_stats",
+    "edge_counts",
+    "open_cache",
+    "open_shard_file",
+    "read_manifest",
+    "to_networkx",
+    "to_pyg",
+    "to_scipy",
+    "verify_caches",
+    "write_shard",
+]

@@ -6,7 +6,7 @@ for an ``(l2a_radius, a2a_radius)`` pair, the distance baseline at "equal reach"
 setting (radii covering 95 % of that setting's L2A and A2A edge lengths, pooled over the
 scenes, :func:`scenegraph.baselines.equal_reach_radius`), or the dense baseline.
 
-For every scene and setting :func:`edge_counts` gives the columns of :data:`COLUMNS`: node
+For every scene and setting :func:`edge_counts` gives the columns of :data:`EDGE_COUNT_COLUMNS`: node
 counts, the number of edges of every relation, and per agent the mean and the maximum degree
 (A2L: lanes an agent sends to, over all agents; L2A / A2A: edges an agent receives, over the
 visible agents). :class:`EdgeStats` keeps the ``[settings, scenes, columns]`` array and writes
@@ -52,7 +52,7 @@ F64 = npt.NDArray[np.float64]
 #: relations counted, in table order
 RELATION_NAMES = ("L2L_F", "L2L_O", "A2L", "L2A", "A2A")
 #: per-scene columns of :func:`edge_counts`
-COLUMNS = (
+EDGE_COUNT_COLUMNS = (
     "agents",
     "visible",
     "lanes",
@@ -114,7 +114,7 @@ def _safe_div(num: F64, den: F64) -> F64:
 
 
 def edge_counts(g: SceneGraph) -> F64:
-    """``[num_scenes, len(COLUMNS)]`` float64 per-scene counts of ``g`` (collated or not).
+    """``[num_scenes, len(EDGE_COUNT_COLUMNS)]`` float64 per-scene counts of ``g`` (collated or not).
 
     Edges are assigned to the scene of their target node. Relations missing from ``g`` count
     as zero edges.
@@ -126,8 +126,8 @@ def edge_counts(g: SceneGraph) -> F64:
     )
     a_scene = g.agent_scene.astype(np.int64)
     l_scene = g.lane_scene.astype(np.int64)
-    out = np.zeros((ns, len(COLUMNS)), dtype=np.float64)
-    col = {name: i for i, name in enumerate(COLUMNS)}
+    out = np.zeros((ns, len(EDGE_COUNT_COLUMNS)), dtype=np.float64)
+    col = {name: i for i, name in enumerate(EDGE_COUNT_COLUMNS)}
     agents = np.bincount(a_scene, minlength=ns).astype(np.float64)
     visible = np.bincount(a_scene[g.agents.visible], minlength=ns).astype(np.float64)
     out[:, col["agents"]] = agents
@@ -162,7 +162,7 @@ def edge_counts(g: SceneGraph) -> F64:
 class EdgeStats:
     """Counts of every setting on every scene.
 
-    ``counts`` ``[len(settings), len(scenario_ids), len(COLUMNS)]`` float64 (see
+    ``counts`` ``[len(settings), len(scenario_ids), len(EDGE_COUNT_COLUMNS)]`` float64 (see
     :func:`edge_counts`); ``quantile`` the share of edge lengths the equal-reach radii cover.
     """
 
@@ -170,7 +170,7 @@ class EdgeStats:
     scenario_ids: tuple[str, ...]
     counts: F64
     quantile: float = 0.95
-    columns: tuple[str, ...] = field(default=COLUMNS)
+    columns: tuple[str, ...] = field(default=EDGE_COUNT_COLUMNS)
 
     def __post_init__(self) -> None:
         want = (len(self.settings), len(self.scenario_ids), len(self.columns))
@@ -549,7 +549,7 @@ def compute_stats(
     for n, scn in enumerate(scenarios):
         if max_scenes is not None and n >= max_scenes:
             break
-        counts = np.zeros((len(settings), len(COLUMNS)))
+        counts = np.zeros((len(settings), len(EDGE_COUNT_COLUMNS)))
         by_radius: dict[float, SceneGraph] = {}
         for i in sparse_idx:
             s = settings[i]
@@ -580,7 +580,11 @@ def compute_stats(
             kept.append(by_radius)
         if progress is not None:
             progress(n + 1, scn.scenario_id)
-    arr = np.stack(per_scene, axis=1) if per_scene else np.zeros((len(settings), 0, len(COLUMNS)))
+    arr = (
+        np.stack(per_scene, axis=1)
+        if per_scene
+        else np.zeros((len(settings), 0, len(EDGE_COUNT_COLUMNS)))
+    )
     if equal_reach:
         for i, s in enumerate(settings):
             if s.kind != "equal_reach":
@@ -611,7 +615,7 @@ def compute_stats(
 
 
 #: columns left NaN ("-") for the dense baseline
-_A2L_COLUMNS = [COLUMNS.index(c) for c in ("A2L", "A2L_per_agent", "A2L_agent_max")]
+_A2L_COLUMNS = [EDGE_COUNT_COLUMNS.index(c) for c in ("A2L", "A2L_per_agent", "A2L_agent_max")]
 #: reach of an equal-reach distance graph when the sparse graph has no edges at all (m)
 _MIN_RADIUS = 1e-6
 

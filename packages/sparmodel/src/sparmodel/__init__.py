@@ -1,1 +1,185 @@
-"""sparmodel."""
+"""sparmodel: the SparScene model (PyTorch), its training, the official WOMD motion metrics,
+predictions, submissions and the CPU demo, on graphs from :mod:`scenegraph`.
+
+Public API (``from sparmodel import ...``; everything else is internal)::
+
+    model      ModelConfig, SparSceneModel, ModelOutput, count_parameters, load_pretrained,
+               export_onnx, load_model, Blocking, BLOCKING_CHOICES, BLOCKING_PRESETS
+    data       GraphBatch, SceneDataset, SceneBatchSampler, make_loader, collate_scenes
+    training   TrainConfig, train, TrainResult, train_step, make_optimizer
+    metrics    compute_motion_metrics, MetricsConfig, MotionMetrics, GroundTruth, TrajectoryType,
+               object_metrics, joint_metrics, group_metrics, aggregate, ObjectMetrics, EVAL_TYPES
+    outputs    Predictions, JointPredictions, STEPS_10HZ, predictions_from_graph,
+               read_predictions, write_predictions, joint_from_marginal, predict_graphs,
+               SubmissionHeader, read_submission, write_submission
+    evaluation evaluate_predictions, evaluate_joint_predictions, evaluate_constant_velocity,
+               evaluate_model, constant_velocity_scenario
+    demo       DemoConfig, BudgetConfig, run_demo, train_for_budget, predict_all, load_graphs,
+               read_parquet_scenarios, convert_shards, synthesise_split,
+               constant_velocity_predictions
+
+The latency benchmark's parts are the public API of :mod:`sparmodel.bench`. Names are imported
+on first use (PEP 562): ``import sparmodel`` loads neither torch nor numpy. ``sparmodel.train``
+is the function even once the submodule of that name is loaded.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from womd_io.lazy import export_lazily
+
+if TYPE_CHECKING:
+    from sparmodel.baselines_cv import constant_velocity_scenario
+    from sparmodel.batch import GraphBatch
+    from sparmodel.blocking import BLOCKING_CHOICES, BLOCKING_PRESETS, Blocking
+    from sparmodel.checkpoint import load_model
+    from sparmodel.config import ModelConfig, TrainConfig
+    from sparmodel.data import SceneBatchSampler, SceneDataset, collate_scenes, make_loader
+    from sparmodel.demo import (
+        constant_velocity_predictions,
+        convert_shards,
+        load_graphs,
+        predict_all,
+        read_parquet_scenarios,
+        run_demo,
+        synthesise_split,
+        train_for_budget,
+    )
+    from sparmodel.demo_config import BudgetConfig, DemoConfig
+    from sparmodel.evaluate import (
+        evaluate_constant_velocity,
+        evaluate_joint_predictions,
+        evaluate_model,
+        evaluate_predictions,
+    )
+    from sparmodel.export import export_onnx, load_pretrained
+    from sparmodel.interactive import JointPredictions, joint_from_marginal
+    from sparmodel.metrics import (
+        EVAL_TYPES,
+        GroundTruth,
+        MetricsConfig,
+        MotionMetrics,
+        ObjectMetrics,
+        TrajectoryType,
+        aggregate,
+        compute_motion_metrics,
+        group_metrics,
+        joint_metrics,
+        object_metrics,
+    )
+    from sparmodel.model import ModelOutput, SparSceneModel, count_parameters
+    from sparmodel.predict import predict_graphs
+    from sparmodel.predictions import (
+        STEPS_10HZ,
+        Predictions,
+        predictions_from_graph,
+        read_predictions,
+        write_predictions,
+    )
+    from sparmodel.submission import SubmissionHeader, read_submission, write_submission
+    from sparmodel.train import TrainResult, make_optimizer, train, train_step
+
+#: public name -> defining module
+_EXPORTS = {
+    "constant_velocity_scenario": "sparmodel.baselines_cv",
+    "GraphBatch": "sparmodel.batch",
+    **dict.fromkeys(("BLOCKING_CHOICES", "BLOCKING_PRESETS", "Blocking"), "sparmodel.blocking"),
+    "load_model": "sparmodel.checkpoint",
+    **dict.fromkeys(("ModelConfig", "TrainConfig"), "sparmodel.config"),
+    **dict.fromkeys(
+        ("SceneBatchSampler", "SceneDataset", "collate_scenes", "make_loader"), "sparmodel.data"
+    ),
+    **dict.fromkeys(
+        ("constant_velocity_predictions", "convert_shards", "load_graphs", "predict_all",
+         "read_parquet_scenarios", "run_demo", "synthesise_split", "train_for_budget"),
+        "sparmodel.demo",
+    ),
+    **dict.fromkeys(("BudgetConfig", "DemoConfig"), "sparmodel.demo_config"),
+    **dict.fromkeys(
+        ("evaluate_constant_velocity", "evaluate_joint_predictions", "evaluate_model",
+         "evaluate_predictions"),
+        "sparmodel.evaluate",
+    ),
+    **dict.fromkeys(("export_onnx", "load_pretrained"), "sparmodel.export"),
+    **dict.fromkeys(("JointPredictions", "joint_from_marginal"), "sparmodel.interactive"),
+    **dict.fromkeys(
+        ("EVAL_TYPES", "GroundTruth", "MetricsConfig", "MotionMetrics", "ObjectMetrics",
+         "TrajectoryType", "aggregate", "compute_motion_metrics", "group_metrics",
+         "joint_metrics", "object_metrics"),
+        "sparmodel.metrics",
+    ),
+    **dict.fromkeys(("ModelOutput", "SparSceneModel", "count_parameters"), "sparmodel.model"),
+    "predict_graphs": "sparmodel.predict",
+    **dict.fromkeys(
+        ("STEPS_10HZ", "Predictions", "predictions_from_graph", "read_predictions",
+         "write_predictions"),
+        "sparmodel.predictions",
+    ),
+    **dict.fromkeys(
+        ("SubmissionHeader", "read_submission", "write_submission"), "sparmodel.submission"
+    ),
+    **dict.fromkeys(("TrainResult", "make_optimizer", "train", "train_step"), "sparmodel.train"),
+}  # fmt: skip
+
+export_lazily(__name__, _EXPORTS)
+
+__all__ = [
+    "BLOCKING_CHOICES",
+    "BLOCKING_PRESETS",
+    "EVAL_TYPES",
+    "STEPS_10HZ",
+    "Blocking",
+    "BudgetConfig",
+    "DemoConfig",
+    "GraphBatch",
+    "GroundTruth",
+    "JointPredictions",
+    "MetricsConfig",
+    "ModelConfig",
+    "ModelOutput",
+    "MotionMetrics",
+    "ObjectMetrics",
+    "Predictions",
+    "SceneBatchSampler",
+    "SceneDataset",
+    "SparSceneModel",
+    "SubmissionHeader",
+    "TrainConfig",
+    "TrainResult",
+    "TrajectoryType",
+    "aggregate",
+    "collate_scenes",
+    "compute_motion_metrics",
+    "constant_velocity_predictions",
+    "constant_velocity_scenario",
+    "convert_shards",
+    "count_parameters",
+    "evaluate_constant_velocity",
+    "evaluate_joint_predictions",
+    "evaluate_model",
+    "evaluate_predictions",
+    "export_onnx",
+    "group_metrics",
+    "joint_from_marginal",
+    "joint_metrics",
+    "load_graphs",
+    "load_model",
+    "load_pretrained",
+    "make_loader",
+    "make_optimizer",
+    "object_metrics",
+    "predict_all",
+    "predict_graphs",
+    "predictions_from_graph",
+    "read_parquet_scenarios",
+    "read_predictions",
+    "read_submission",
+    "run_demo",
+    "synthesise_split",
+    "train",
+    "train_for_budget",
+    "train_step",
+    "write_predictions",
+    "write_submission",
+]
