@@ -10,7 +10,14 @@ import os
 import numpy as np
 import pytest
 from rich.console import Console
-from scenegraph.stats import EDGE_COUNT_COLUMNS, EdgeStats, Setting, compute_stats, edge_counts, sweep_settings
+from scenegraph.stats import (
+    EDGE_COUNT_COLUMNS,
+    EdgeStats,
+    Setting,
+    compute_stats,
+    edge_counts,
+    sweep_settings,
+)
 from sg_scenes import Agent, Lane, make_scenario, straight
 from test_baselines_helpers import make_graph
 
@@ -142,7 +149,11 @@ def test_outputs_csv_json_table(chain_stats: EdgeStats, tmp_path) -> None:
     assert got[1]["setting"] == "sparse r=2 FF" and float(got[1]["L2A_mean"]) == 4
     assert got[1]["l2a_radius"] == "" and float(got[1]["radius"]) == 2.0
     j = json.loads(chain_stats.to_json(tmp_path / "s.json").read_text())
-    assert j["scenes"] == 1 and j["scenario_ids"] == ["chain"] and j["columns"] == list(EDGE_COUNT_COLUMNS)
+    assert (
+        j["scenes"] == 1
+        and j["scenario_ids"] == ["chain"]
+        and j["columns"] == list(EDGE_COUNT_COLUMNS)
+    )
     assert j["summary"][1]["A2A_max"] == 1
     assert j["per_scene"][1]["counts"][0][col("L2A")] == 4
     assert not list(tmp_path.glob(".*"))  # no temp files left behind

@@ -533,6 +533,15 @@ def _check_scores(score: npt.ArrayLike | None, g: int, m_all: int) -> F64:
     return out
 
 
+def _at_2hz(pred_trajectory: npt.ArrayLike, leading: str, config: MetricsConfig) -> F64:
+    """``pred_trajectory`` at the 16 metric steps; ValueError unless it is
+    ``[<leading>, steps, 2]`` (``leading`` e.g. ``"K, M"``)."""
+    traj = subsample_to_2hz(pred_trajectory, config)
+    if traj.ndim != leading.count(",") + 3:
+        raise ValueError(f"pred_trajectory must be [{leading}, steps, 2], got {traj.shape}")
+    return traj
+
+
 def object_metrics(
     pred_trajectory: npt.ArrayLike,
     pred_score: npt.ArrayLike | None,
@@ -547,9 +556,7 @@ def object_metrics(
     in the order given count. ``pred_score`` ``[K, M]`` finite non-negative confidences or None
     (uniform). ``targets`` ``[K]`` index of each object's track in ``gt``.
     """
-    traj = subsample_to_2hz(pred_trajectory, config)
-    if traj.ndim != 4:
-        raise ValueError(f"pred_trajectory must be [K, M, steps, 2], got {traj.shape}")
+    traj = _at_2hz(pred_trajectory, "K, M", config)
     tgt = np.asarray(targets, dtype=np.int64)
     if tgt.shape != traj.shape[:1]:
         raise ValueError(f"targets must have shape [{traj.shape[0]}], got {tgt.shape}")
@@ -569,9 +576,7 @@ def joint_metrics(
     future of its ``A`` agents), ``pred_score`` ``[G, M]`` or None, ``targets`` ``[G, A]`` track
     indices. Rows of the result are groups (see :func:`group_metrics`).
     """
-    traj = subsample_to_2hz(pred_trajectory, config)
-    if traj.ndim != 5:
-        raise ValueError(f"pred_trajectory must be [G, M, A, steps, 2], got {traj.shape}")
+    traj = _at_2hz(pred_trajectory, "G, M, A", config)
     return group_metrics(traj, pred_score, gt, targets, config)
 
 
