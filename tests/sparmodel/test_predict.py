@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import stat
 
 import numpy as np
@@ -12,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from eval_helpers import ConstantVelocityModule, graph_from_scenario, straight_scenarios
+from sparmodel.interactive import JointPredictions
 from sparmodel.predictions import (
     STEPS_2HZ,
     STEPS_10HZ,
@@ -101,6 +103,39 @@ def test_predictions_validate_shapes() -> None:
         Predictions(
             ("a",), np.array([1]), np.full((1, 1, 16, 2), np.nan), np.ones((1, 1)), STEPS_2HZ
         )
+
+
+@pytest.mark.parametrize("agents", [None, 2])
+def test_marginal_and_joint_predictions_share_one_field_check(agents: int | None) -> None:
+    """Predictions ``[K, M, T, 2]`` and JointPredictions ``[G, M, 2, T, 2]`` go through the same
+    checks (set_checked_fields): layout, ids, scores, increasing steps, finite values."""
+    a = () if agents is None else (agents,)
+
+    def make(**over: object) -> Predictions | JointPredictions:
+        args = dict(scenario_id=("s", "t"), object_id=np.arange(2 * (agents or 1)).reshape(2, *a),
+                    trajectories=np.zeros((2, 3, *a, 16, 2)), scores=np.ones((2, 3)),
+                    steps=STEPS_2HZ) | over  # fmt: skip
+        return (Predictions if agents is None else JointPredictions)(**args)  # type: ignore[arg-type]
+
+    p = make()
+    assert p.trajectories.dtype == np.float64 and p.scores.dtype == np.float32
+    assert (
+        p.object_id.dtype == np.int64 and p.steps.dtype == np.int16 and p.scenario_id == ("s", "t")
+    )
+    layout = "K, M, T, 2" if agents is None else "G, M, 2, T, 2"
+    with pytest.raises(ValueError, match=re.escape(f"trajectories must be [{layout}]")):
+        make(trajectories=np.zeros((2, 3, 16, 3)))
+    with pytest.raises(ValueError, match="scenario_id must have 2 entries"):
+        make(scenario_id=("s",))
+    with pytest.raises(ValueError, match=re.escape("scores must have shape [2, 3]")):
+        make(scores=np.ones((2, 4)))
+    with pytest.raises(ValueError, match="steps must be .16. strictly increasing"):
+        make(steps=STEPS_2HZ[::-1])
+    bad = np.zeros((2, 3, *a, 16, 2))
+    bad[1, 2, ..., 5, 0] = np.inf
+    who = "object 1" if agents is None else "objects [2, 3]"
+    with pytest.raises(ValueError, match=re.escape(f"scenario t {who}: non-finite trajectory")):
+        make(trajectories=bad)
 
 
 def test_predictions_from_graph_keeps_tracks_to_predict_in_global_frame() -> None:

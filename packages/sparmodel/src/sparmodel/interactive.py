@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from sparmodel.predictions import STEPS_2HZ, Predictions
+from sparmodel.predictions import STEPS_2HZ, Predictions, set_checked_fields
 
 if TYPE_CHECKING:
     from womd_io.scenario import Scenario
@@ -51,31 +51,7 @@ class JointPredictions:
     steps: npt.NDArray[np.int16]
 
     def __post_init__(self) -> None:
-        traj = np.asarray(self.trajectories, dtype=np.float64)
-        if traj.ndim != 5 or traj.shape[2] != NUM_AGENTS or traj.shape[4] != 2:
-            raise ValueError(f"joint trajectories must be [G, M, 2, T, 2], got {traj.shape}")
-        g, m, _, t, _ = traj.shape
-        oid = np.asarray(self.object_id, dtype=np.int64)
-        sid = tuple(str(s) for s in self.scenario_id)
-        scores = np.asarray(self.scores, dtype=np.float32)
-        steps = np.asarray(self.steps, dtype=np.int16)
-        if len(sid) != g or oid.shape != (g, NUM_AGENTS):
-            raise ValueError(f"scenario_id must have {g} entries and object_id shape [{g}, 2]")
-        if scores.shape != (g, m):
-            raise ValueError(f"scores must have shape [{g}, {m}], got {scores.shape}")
-        if steps.shape != (t,):
-            raise ValueError(f"steps must have {t} entries, got {steps.shape}")
-        bad = np.nonzero(~np.isfinite(traj).reshape(g, -1).all(1))[0]
-        if bad.size:
-            i = int(bad[0])
-            raise ValueError(
-                f"scenario {sid[i]} objects {oid[i].tolist()}: joint trajectories contain "
-                "non-finite values"
-            )
-        for name, val in (("trajectories", traj), ("object_id", oid), ("scores", scores)):
-            object.__setattr__(self, name, val)
-        object.__setattr__(self, "scenario_id", sid)
-        object.__setattr__(self, "steps", steps)
+        set_checked_fields(self, agents=NUM_AGENTS)
 
     @property
     def num_groups(self) -> int:

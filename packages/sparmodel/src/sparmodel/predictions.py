@@ -30,6 +30,8 @@ from womd_io.atomic import atomic_path
 if TYPE_CHECKING:
     from scenegraph.graph import SceneGraph
 
+    from sparmodel.interactive import JointPredictions
+
 F64 = npt.NDArray[np.float64]
 
 CURRENT_INDEX = 10
@@ -67,32 +69,7 @@ class Predictions:
     steps: npt.NDArray[np.int16]
 
     def __post_init__(self) -> None:
-        traj = np.asarray(self.trajectories, dtype=np.float64)
-        if traj.ndim != 4 or traj.shape[3] != 2:
-            raise ValueError(f"trajectories must be [K, M, T, 2], got {traj.shape}")
-        k, m, t, _ = traj.shape
-        oid = np.asarray(self.object_id, dtype=np.int64)
-        scores = np.asarray(self.scores, dtype=np.float32)
-        steps = np.asarray(self.steps, dtype=np.int16)
-        sid = tuple(str(s) for s in self.scenario_id)
-        if len(sid) != k or oid.shape != (k,):
-            raise ValueError(f"scenario_id and object_id must have {k} entries")
-        if scores.shape != (k, m):
-            raise ValueError(f"scores must have shape [{k}, {m}], got {scores.shape}")
-        if steps.shape != (t,) or (t > 1 and np.any(np.diff(steps) <= 0)):
-            raise ValueError(f"steps must be [{t}] strictly increasing, got {steps.tolist()}")
-        bad = np.nonzero(~np.isfinite(traj).reshape(k, -1).all(axis=1))[0]
-        if bad.size:
-            i = int(bad[0])
-            raise ValueError(
-                f"scenario {sid[i]} object {int(oid[i])}: non-finite trajectory values "
-                f"({bad.size} objects in all)"
-            )
-        object.__setattr__(self, "trajectories", traj)
-        object.__setattr__(self, "object_id", oid)
-        object.__setattr__(self, "scores", scores)
-        object.__setattr__(self, "steps", steps)
-        object.__setattr__(self, "scenario_id", sid)
+        set_checked_fields(self, agents=None)
 
     @property
     def num_objects(self) -> int:
@@ -153,6 +130,47 @@ class Predictions:
             scores=np.concatenate([p.scores for p in parts]),
             steps=steps,
         )
+
+
+def set_checked_fields(pred: Predictions | JointPredictions, agents: int | None) -> None:
+    """Check the fields of a (frozen) :class:`Predictions` (``agents=None``) or
+    :class:`~sparmodel.interactive.JointPredictions` (``agents`` per group) and store them with
+    their dtypes; ValueError naming the first bad field, or the first object with a non-finite
+    trajectory value.
+
+    Layouts: ``trajectories`` ``[K, M, T, 2]`` or ``[G, M, A, T, 2]``, ``object_id`` ``[K]`` or
+    ``[G, A]``, ``scenario_id`` ``[K | G]``, ``scores`` ``[K | G, M]``, ``steps`` ``[T]``
+    strictly increasing.
+    """
+    per_object = () if agents is None else (agents,)
+    traj = np.asarray(pred.trajectories, dtype=np.float64)
+    if traj.ndim != 4 + len(per_object) or traj.shape[2:-2] != per_object or traj.shape[-1] != 2:
+        layout = "K, M, T, 2" if agents is None else f"G, M, {agents}, T, 2"
+        raise ValueError(f"trajectories must be [{layout}], got {traj.shape}")
+    k, m, t = traj.shape[0], traj.shape[1], traj.shape[-2]
+    sid = tuple(str(s) for s in pred.scenario_id)
+    oid = np.asarray(pred.object_id, dtype=np.int64)
+    scores = np.asarray(pred.scores, dtype=np.float32)
+    steps = np.asarray(pred.steps, dtype=np.int16)
+    if len(sid) != k or oid.shape != (k, *per_object):
+        raise ValueError(
+            f"scenario_id must have {k} entries and object_id shape {[k, *per_object]}"
+        )
+    if scores.shape != (k, m):
+        raise ValueError(f"scores must have shape [{k}, {m}], got {scores.shape}")
+    if steps.shape != (t,) or (t > 1 and np.any(np.diff(steps) <= 0)):
+        raise ValueError(f"steps must be [{t}] strictly increasing, got {steps.tolist()}")
+    bad = np.nonzero(~np.isfinite(traj).reshape(k, -1).all(axis=1))[0]
+    if bad.size:
+        i = int(bad[0])
+        who = f"object {int(oid[i])}" if agents is None else f"objects {oid[i].tolist()}"
+        raise ValueError(
+            f"scenario {sid[i]} {who}: non-finite trajectory values ({bad.size} "
+            f"{'objects' if agents is None else 'groups'} in all)"
+        )
+    fields = {"scenario_id": sid, "object_id": oid, "trajectories": traj, "scores": scores}
+    for name, value in (fields | {"steps": steps}).items():
+        object.__setattr__(pred, name, value)
 
 
 def agent_to_global(trajectories: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
