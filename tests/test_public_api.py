@@ -130,6 +130,15 @@ def test_tools_import_only_public_names() -> None:
     assert not bad, "\n".join(bad)
 
 
+def test_python_in_tool_scripts_imports_only_public_names() -> None:
+    heredoc = re.compile(r"<<'PYEOF'\n(.*?)^PYEOF$", re.S | re.M)
+    blocks = [(f"tools/{sh.name}", m.group(1)) for sh in sorted((ROOT / "tools").glob("*.sh"))
+              for m in heredoc.finditer(sh.read_text())]  # fmt: skip
+    assert len(blocks) >= 4  # gpu_check.sh: data, syncs, onnx_check; bench_gpu.sh: profile
+    bad = [v for where, body in blocks for v in _violations(where, ast.parse(body))]
+    assert not bad, "\n".join(bad)
+
+
 def test_doc_examples_import_only_public_names() -> None:
     checked, problems = 0, []
     for where, body in _doc_blocks():

@@ -7,50 +7,30 @@
 # bf16/ (bench.json, bench.md, bench.png), profile_largest.txt (module times and op table of the
 # largest forward), log.txt. Scenes come from the real pipeline (synthetic shards -> Parquet
 # -> graph cache) under OUT_DIR/data, or from $BENCH_SOURCE (a graph cache) when set.
-# Environment: BENCH_RUNS, BENCH_BUDGET (s per cell) and BENCH_PRESET shorten a run (gpu_check.sh).
+# Environment: BENCH_RUNS, BENCH_BUDGET (s per cell) and BENCH_PRESET shorten a run (gpu_check.sh);
+# BENCH_DEVICE=auto|cuda|cpu (cuda: fail in one line, exit 2, without a GPU).
 # Uses the repository's .venv (or $PYTHON). Without a CUDA device it falls back to a short CPU
 # run so the script itself can be checked anywhere (the result then says device cpu).
 set -uo pipefail
 
-if [[ $# -ne 1 ]]; then
-    echo "usage: $0 OUT_DIR" >&2
-    exit 2
-fi
-OUT="$1"
-mkdir -p "$OUT"
-OUT="$(cd "$OUT" && pwd)"
-REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-cd "$REPO"
-PY="${PYTHON:-$REPO/.venv/bin/python}"
-if [[ ! -x "$PY" ]]; then
-    echo "no python at $PY (run 'uv sync' first or set PYTHON)" >&2
-    exit 2
-fi
-export PYTHONWARNINGS=ignore
-LOG="$OUT/log.txt"
-: > "$LOG"
-START=$(date +%s)
-say() { echo "[$(( $(date +%s) - START ))s] $*" | tee -a "$LOG"; }
+source "$(dirname "${BASH_SOURCE[0]}")/gpu_env.sh"
+gpu_env_init "$0 OUT_DIR" "$@"
+DEVICE="$(pick_device "${BENCH_DEVICE:-auto}" BENCH_DEVICE)" || exit 2
 
 {
-    echo "date_utc: $(date -u +%Y-%m-%dT%H:%M:%SZ)"
-    echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo unknown) $(git status --porcelain 2>/dev/null | wc -l) changed files"
-    echo "cpu: $(lscpu 2>/dev/null | sed -n 's/^Model name: *//p')"
+    env_header
     "$PY" -c 'import torch, torch_geometric as pyg; print("torch", torch.__version__, "cuda", torch.version.cuda, "pyg", pyg.__version__); print("cuda_available", torch.cuda.is_available())'
 } > "$OUT/env.txt" 2>&1
 
-if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1 \
-    && "$PY" -c 'import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)'; then
+if [[ "$DEVICE" == "cuda" ]]; then
     nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv > "$OUT/gpu.txt" 2>&1
     nvidia-smi >> "$OUT/gpu.txt" 2>&1
-    DEVICE=cuda
     say "GPU: $(nvidia-smi --query-gpu=name --format=csv,noheader | head -1)"
     SIZES="1,2,4,32,80"; RUNS="${BENCH_RUNS:-200}"; WARMUP=20; BUDGET="${BENCH_BUDGET:-8}"; POOL=160
     VARIANTS="sparse,distance,equal_reach,dense,dense_all"; BF16_MEM=(--memory)
     ORT=(--no-onnxruntime)  # the onnxruntime row is a CPU row: see a CPU bench
 else
     echo "no CUDA device: CPU fallback (short run)" > "$OUT/gpu.txt"
-    DEVICE=cpu
     say "no CUDA device, CPU fallback"
     SIZES="${BENCH_FALLBACK_SIZES:-1,2}"; RUNS=3; WARMUP=1; BUDGET=5; POOL="${BENCH_FALLBACK_POOL:-2}"
     VARIANTS="sparse,dense"; BF16_MEM=(--no-memory)
@@ -80,12 +60,10 @@ say "profile of the largest batch"
 import sys
 from pathlib import Path
 
-from scenegraph.cache import open_cache
-from scenegraph.collate import collate
+from scenegraph import collate, open_cache
 
-from sparmodel.batch import GraphBatch
-from sparmodel.bench.models import ModelSpec, build_model
-from sparmodel.bench.profile import module_times, op_table
+from sparmodel import GraphBatch
+from sparmodel.bench import ModelSpec, build_model, module_times, op_table
 
 out, device, n = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
 import json

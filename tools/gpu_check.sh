@@ -3,6 +3,7 @@
 #
 #   tools/gpu_check.sh OUT_DIR              # CUDA when torch sees a GPU, else a short CPU run
 #   GPU_CHECK_DEVICE=cpu tools/gpu_check.sh OUT_DIR   # force the CPU path (checks the script)
+#   GPU_CHECK_DEVICE=cuda tools/gpu_check.sh OUT_DIR  # fail in one line (exit 2) without a GPU
 #
 # Steps (each logged with its exit code and seconds into OUT_DIR/summary.md):
 #   1. card name, driver, torch/CUDA versions           -> gpu.txt, env.txt
@@ -16,28 +17,11 @@
 # Exit code: 0 when every step passed, 1 otherwise (the summary says which failed).
 set -uo pipefail
 
-if [[ $# -ne 1 ]]; then
-    echo "usage: $0 OUT_DIR   (GPU_CHECK_DEVICE=cpu forces the short CPU run)" >&2
-    exit 2
-fi
-OUT="$1"
-mkdir -p "$OUT"
-OUT="$(cd "$OUT" && pwd)"
-REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-cd "$REPO"
-PY="${PYTHON:-$REPO/.venv/bin/python}"
-if [[ ! -x "$PY" ]]; then
-    echo "no python at $PY (run 'uv sync' first or set PYTHON)" >&2
-    exit 2
-fi
+source "$(dirname "${BASH_SOURCE[0]}")/gpu_env.sh"
+gpu_env_init "$0 OUT_DIR   (GPU_CHECK_DEVICE=cpu forces the short CPU run)" "$@"
 SPAR=("$PY" -m sparmodel.cli)
-export PYTHONWARNINGS=ignore
-LOG="$OUT/log.txt"
 SUMMARY="$OUT/summary.md"
-: > "$LOG"
-START=$(date +%s)
 FAILED=0
-say() { echo "[$(( $(date +%s) - START ))s] $*" | tee -a "$LOG"; }
 # step NAME TIMEOUT_S CMD...: run, log, record "| name | exit | seconds |"
 step() {
     local name="$1" limit="$2"; shift 2
@@ -53,18 +37,9 @@ step() {
 }
 : > "$OUT/steps.md"
 
-DEVICE="${GPU_CHECK_DEVICE:-auto}"
-if [[ "$DEVICE" == "auto" ]]; then
-    if "$PY" -c 'import sys, torch; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
-        DEVICE=cuda
-    else
-        DEVICE=cpu
-    fi
-fi
+DEVICE="$(pick_device "${GPU_CHECK_DEVICE:-auto}" GPU_CHECK_DEVICE)" || exit 2
 {
-    echo "date_utc: $(date -u +%Y-%m-%dT%H:%M:%SZ)"
-    echo "git: $(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
-    echo "cpu: $(lscpu 2>/dev/null | sed -n 's/^Model name: *//p')"
+    env_header
     "$PY" -c 'import torch; print("torch", torch.__version__, "cuda", torch.version.cuda, "available", torch.cuda.is_available()); print("card", torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"); print("bf16", torch.cuda.is_available() and torch.cuda.is_bf16_supported())'
 } > "$OUT/env.txt" 2>&1
 if [[ "$DEVICE" == "cuda" ]]; then
@@ -84,8 +59,7 @@ step data 240 "$PY" - "$DATA" "$TRAIN_SCENES" "$VAL_SCENES" "$SYNTH" <<'PYEOF'
 import json, sys
 from pathlib import Path
 
-from scenegraph.cache import build_cache
-from scenegraph.config import GraphConfig
+from scenegraph import GraphConfig, build_cache
 from womd_io.synthetic import SynthConfig, write_synthetic_shards
 
 data, n_train, n_val, preset = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
@@ -115,10 +89,8 @@ step train_resume 240 "${TRAIN[@]}" --resume
 step syncs 120 "$PY" - "$RUN/last.pt" "$VAL_CACHE" "$DEVICE" "$OUT/syncs.txt" <<'PYEOF'
 import sys, warnings
 import torch
-from scenegraph.cache import open_cache
-from scenegraph.collate import collate
-from sparmodel.batch import GraphBatch
-from sparmodel.checkpoint import load_model
+from scenegraph import collate, open_cache
+from sparmodel import GraphBatch, load_model
 
 ckpt, cache, device, out = sys.argv[1:5]
 model, _ = load_model(ckpt, map_location=device)
@@ -154,9 +126,8 @@ step onnx_check 120 "$PY" - "$OUT/export" "$VAL_CACHE" <<'PYEOF'
 import sys
 import numpy as np
 import torch
-from scenegraph.cache import open_cache
-from sparmodel.batch import GraphBatch
-from sparmodel.export import load_pretrained, onnx_session, run_onnx
+from scenegraph import open_cache
+from sparmodel import GraphBatch, load_pretrained, onnx_session, run_onnx
 
 folder, cache = sys.argv[1:3]
 model = load_pretrained(folder)
@@ -171,9 +142,9 @@ PYEOF
 
 if [[ "$DEVICE" == "cuda" ]]; then
     # shortened (100 runs, 4 s per cell) to keep the whole check under 8 minutes
-    step bench_gpu 300 env BENCH_RUNS=100 BENCH_BUDGET=4 tools/bench_gpu.sh "$OUT/bench"
+    step bench_gpu 300 env BENCH_DEVICE=cuda BENCH_RUNS=100 BENCH_BUDGET=4 tools/bench_gpu.sh "$OUT/bench"
 else
-    step bench_gpu 600 env BENCH_FALLBACK_SIZES=1 BENCH_FALLBACK_POOL=1 BENCH_PRESET=tiny \
+    step bench_gpu 600 env BENCH_DEVICE=cpu BENCH_FALLBACK_SIZES=1 BENCH_FALLBACK_POOL=1 BENCH_PRESET=tiny \
         tools/bench_gpu.sh "$OUT/bench"
 fi
 

@@ -4,7 +4,7 @@ predictions, submissions and the CPU demo, on graphs from :mod:`scenegraph`.
 Public API (``from sparmodel import ...``; everything else is internal)::
 
     model      ModelConfig, SparSceneModel, ModelOutput, count_parameters, load_pretrained,
-               export_onnx, load_model, Blocking, BLOCKING_CHOICES, BLOCKING_PRESETS
+               export_onnx, onnx_session, run_onnx, load_model, Blocking, BLOCKING_CHOICES, BLOCKING_PRESETS
     data       GraphBatch, SceneDataset, SceneBatchSampler, make_loader, collate_scenes
     training   TrainConfig, train, TrainResult, train_step, make_optimizer
     metrics    compute_motion_metrics, MetricsConfig, MotionMetrics, GroundTruth, TrajectoryType,
@@ -53,7 +53,7 @@ if TYPE_CHECKING:
         evaluate_model,
         evaluate_predictions,
     )
-    from sparmodel.export import export_onnx, load_pretrained
+    from sparmodel.export import export_onnx, load_pretrained, onnx_session, run_onnx
     from sparmodel.interactive import JointPredictions, joint_from_marginal
     from sparmodel.metrics import (
         EVAL_TYPES,
@@ -101,7 +101,9 @@ _EXPORTS = {
          "evaluate_predictions"),
         "sparmodel.evaluate",
     ),
-    **dict.fromkeys(("export_onnx", "load_pretrained"), "sparmodel.export"),
+    **dict.fromkeys(
+        ("export_onnx", "load_pretrained", "onnx_session", "run_onnx"), "sparmodel.export"
+    ),
     **dict.fromkeys(("JointPredictions", "joint_from_marginal"), "sparmodel.interactive"),
     **dict.fromkeys(
         ("EVAL_TYPES", "GroundTruth", "MetricsConfig", "MotionMetrics", "ObjectMetrics",
@@ -169,12 +171,14 @@ __all__ = [
     "make_loader",
     "make_optimizer",
     "object_metrics",
+    "onnx_session",
     "predict_all",
     "predict_graphs",
     "predictions_from_graph",
     "read_parquet_scenarios",
     "read_predictions",
     "read_submission",
+    "run_onnx",
     "run_demo",
     "synthesise_split",
     "train",

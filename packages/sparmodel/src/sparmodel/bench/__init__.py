@@ -10,7 +10,7 @@ Modules: :mod:`~sparmodel.bench.scenes` (batches through the real pipeline),
 Public API (``from sparmodel.bench import ...``; names are imported on first use)::
 
     BenchOptions, run_bench, SceneSource, ScenePool, open_pool, select_scenes, order_typical,
-    make_batches, ModelSpec, build_model
+    make_batches, ModelSpec, build_model, module_times, op_table
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from womd_io.lazy import export_lazily
 
 if TYPE_CHECKING:
     from sparmodel.bench.models import ModelSpec, build_model
+    from sparmodel.bench.profile import module_times, op_table
     from sparmodel.bench.runner import BenchOptions, run_bench
     from sparmodel.bench.scenes import (
         ScenePool,
@@ -34,6 +35,7 @@ if TYPE_CHECKING:
 #: public name -> defining module
 _EXPORTS = {
     **dict.fromkeys(("ModelSpec", "build_model"), "sparmodel.bench.models"),
+    **dict.fromkeys(("module_times", "op_table"), "sparmodel.bench.profile"),
     **dict.fromkeys(("BenchOptions", "run_bench"), "sparmodel.bench.runner"),
     **dict.fromkeys(
         ("ScenePool", "SceneSource", "make_batches", "open_pool", "order_typical",
@@ -51,6 +53,8 @@ __all__ = [
     "SceneSource",
     "build_model",
     "make_batches",
+    "module_times",
+    "op_table",
     "open_pool",
     "order_typical",
     "run_bench",
