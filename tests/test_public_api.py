@@ -52,37 +52,30 @@ def test_type_checking_imports_match_the_served_names(package: str) -> None:
     assert seen == pkg._EXPORTS
 
 
-def test_import_loads_nothing_heavy() -> None:
+def test_import_loads_nothing_heavy_and_scenegraph_never_torch() -> None:
     heavy = ("numpy", "pyarrow", "torch", "scipy")
     code = (
         "import sys\nimport scenegraph, sparmodel, sparmodel.bench\n"
-        f"print(sorted(m for m in {heavy!r} if m in sys.modules))"
-    )
-    assert _fresh(code) == "[]"
-
-
-def test_all_of_scenegraph_loads_no_torch() -> None:
-    code = (
-        "import sys, scenegraph\n"
+        f"print(sorted(m for m in {heavy!r} if m in sys.modules))\n"
         "for n in scenegraph.__all__: getattr(scenegraph, n)\n"
         "print('numpy' in sys.modules, 'torch' in sys.modules)"
     )
-    assert _fresh(code) == "True False"
+    assert _fresh(code).splitlines() == ["[]", "True False"]
 
 
 def test_function_named_like_its_submodule_stays_the_function() -> None:
+    # public name first, then the submodule; and the submodule first (fresh interpreters)
     code = (
-        "import scenegraph, sparmodel\n"
-        "f, g = scenegraph.collate, sparmodel.train\n"
-        "import scenegraph.collate, sparmodel.train\n"
-        "import importlib\n"
-        "m = importlib.import_module('sparmodel.train')\n"
-        "print(scenegraph.collate is f, sparmodel.train is g is m.train, callable(f))"
+        "import scenegraph\nf = scenegraph.collate\nimport scenegraph.collate\n"
+        "print(scenegraph.collate is f, callable(f))"
     )
-    assert _fresh(code) == "True True True"
-    # loaded submodule first, public name second
-    code = "import sparmodel.train\nimport sparmodel\nprint(type(sparmodel.train).__name__)"
+    assert _fresh(code) == "True True"
+    code = "import scenegraph.collate\nimport scenegraph\nprint(type(scenegraph.collate).__name__)"
     assert _fresh(code) == "function"
+    import sparmodel
+
+    module = importlib.import_module("sparmodel.train")
+    assert sparmodel.train is module.train and callable(module.train_step)
 
 
 def _imports(tree: ast.AST) -> list[tuple[int, str, list[str]]]:
