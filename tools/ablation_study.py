@@ -29,14 +29,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _study import mean_std, save_json
 
 VARIANTS = ("AL+G2", "AL+G12", "full")
 RADII = (5.0, 10.0, 30.0, 50.0)
@@ -65,21 +64,6 @@ def _load(path: Path) -> dict[str, Any]:
     if path.exists():
         return json.loads(path.read_text())
     return {"runs": {}, "edges": {}, "cv": None, "setup": {}}
-
-
-def _save(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v)}")
 
 
 def run_key(variant: str, radius: float, strategy: str, seed: int) -> str:
@@ -218,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     data["setup"] = setup
     if data.get("cv") is None:
         data["cv"] = _metrics_dict(evaluate_constant_velocity(scenarios, with_map=False))
-        _save(args.out, data)
+        save_json(args.out, data)
 
     graphs: dict[tuple[float, str], tuple[list[Any], list[Any]]] = {}
 
@@ -236,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
                 data["edges"][ekey] = {
                     c: float(v) for c, v in zip(EDGE_COUNT_COLUMNS, counts, strict=True)
                 }
-                _save(args.out, data)
+                save_json(args.out, data)
             print(f"graphs {gcfg.describe()}: {time.perf_counter() - t0:.0f} s", flush=True)
             graphs[key] = (g_tr, g_he)
         return graphs[key]
@@ -269,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             "final_loss": float(np.mean(hist.loss[-20:])), "metrics": _metrics_dict(mm),
         }  # fmt: skip
         data["runs"][key] = rec
-        _save(args.out, data)
+        save_json(args.out, data)
         print(
             f"[{k + 1}/{len(todo)}] {key}: minFDE@8s {rec['metrics']['8s']['min_fde']:.3f} m "
             f"(CV {data['cv']['8s']['min_fde']:.3f}) in {train_s:.0f} s", flush=True,
@@ -346,15 +330,6 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
 # --------------------------------------------------------------------------- tables
 
 
-def _mean_std(values: list[float]) -> str:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return "-"
-    if v.size == 1:
-        return f"{v[0]:.3f}"
-    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
-
-
 def markdown(data: dict[str, Any]) -> str:
     """The result tables (Markdown) of a results JSON."""
     runs = list(data.get("runs", {}).values())
@@ -380,7 +355,7 @@ def markdown(data: dict[str, Any]) -> str:
         if not sel:
             continue
         cells = " | ".join(
-            " | ".join(_mean_std([r["metrics"][h][m] for r in sel])
+            " | ".join(mean_std([r["metrics"][h][m] for r in sel])
                        for m in ("min_ade", "min_fde", "miss_rate"))
             for h in hz
         )  # fmt: skip
@@ -402,7 +377,7 @@ def markdown(data: dict[str, Any]) -> str:
                and r["strategy"] == "OFF"]  # fmt: skip
         if sel:
             type_cells = [
-                _mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
+                mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
                 for t in types
             ]
             lines.append(f"| {v} | " + " | ".join(type_cells) + " |")
@@ -430,8 +405,8 @@ def markdown(data: dict[str, Any]) -> str:
             if e is None and not rr:
                 continue
             ecells = " | ".join(f"{e[c]:.0f}" if e else "-" for c in RELATIONS)
-            fde = _mean_std([r["metrics"]["8s"]["min_fde"] for r in rr]) if rr else "-"
-            ade = _mean_std([r["metrics"]["8s"]["min_ade"] for r in rr]) if rr else "-"
+            fde = mean_std([r["metrics"]["8s"]["min_fde"] for r in rr]) if rr else "-"
+            ade = mean_std([r["metrics"]["8s"]["min_ade"] for r in rr]) if rr else "-"
             t = f"{np.mean([r['train_s'] for r in rr]):.0f}" if rr else "-"
             name = f"{radius:g} m" if label == "radius" else st
             rows.append(f"| {name} | {ecells} | {ade} | {fde} | {t} |")

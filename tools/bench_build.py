@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _timing import best_of
 from scenegraph import GraphConfig, build_cache, build_scene_graph, open_cache, write_shard
 from womd_io import read_scenarios
 from womd_io.codec import decode_scenario, encode_scenario
@@ -45,16 +46,10 @@ CPU: dict[str, float] = {}
 
 
 def _best(fn, repeat: int = 3, key: str = "") -> float:  # type: ignore[no-untyped-def]
-    """Best-of-``repeat`` wall time of ``fn()`` in seconds; the best process CPU time (what
-    one core spends, unaffected by waiting for a shared CPU) goes to ``CPU[key]``."""
-    times, cpu = [], []
-    for _ in range(repeat):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        times.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    CPU[key] = min(cpu)
-    return min(times)
+    """Best-of-``repeat`` wall time of ``fn()`` in seconds; the best process CPU time goes to
+    ``CPU[key]``."""
+    wall, CPU[key] = best_of(fn, repeat)
+    return wall
 
 
 def bench_input(name: str, tfrecord: Path, work: Path, cfg: GraphConfig) -> dict:

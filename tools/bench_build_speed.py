@@ -36,7 +36,8 @@ from io import BytesIO
 from pathlib import Path
 from typing import Any
 
-from bench_preprocess import SAMPLE, _data_root, cpu_model, real_payloads, synthetic_payloads
+from _timing import machine_meta, write_report
+from bench_preprocess import input_payloads
 from bench_preprocess import write_shard as write_tfrecord
 
 REPO = Path(__file__).resolve().parent.parent
@@ -158,26 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
-    results = []
     with tempfile.TemporaryDirectory(prefix="bench_build_speed_") as tmp:
         work = Path(tmp)
         versions = {"before": export_ref(args.before, work / "before"), "after": REPO}
-        sample = _data_root() / SAMPLE
-        if args.real_scenes > 0 and sample.is_file():
-            payloads = real_payloads(sample, args.real_scenes)
-            name = f"real x{args.real_scenes}"
-            results.append(bench_input(name, payloads, work, versions, args.repeat))
-        elif args.real_scenes > 0:
-            print(f"real sample not found at {sample}; skipped", file=sys.stderr)
-        if args.synth_scenes > 0:
-            payloads = synthetic_payloads(args.synth_scenes, args.synth_seed)
-            name = f"synthetic {args.synth_scenes}"
-            results.append(bench_input(name, payloads, work, versions, args.repeat))
-    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "before": args.before,
-            "load_start": load0, "load_end": os.getloadavg()[0]}  # fmt: skip
-    print(f"{meta}\n\n{markdown(results, args.before)}")
-    if args.json is not None:
-        args.json.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+        results = [
+            bench_input(name, payloads, work, versions, args.repeat)
+            for name, payloads in input_payloads(
+                args.real_scenes, args.synth_scenes, args.synth_seed
+            )
+        ]
+    meta = machine_meta(load0, before=args.before)
+    write_report(meta, results, markdown(results, args.before), json_path=args.json)
     return 0
 
 

@@ -18,11 +18,11 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from _timing import best_of
 from scenegraph import (
     GraphConfig,
     batch_to_graph,
@@ -39,17 +39,6 @@ from womd_io.tfrecord import iter_records, write_records
 def _data_root() -> Path:
     env = os.environ.get("SPARSCENE_DATA")
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def _best(fn: Callable[[], Any], repeat: int = 3) -> tuple[float, float]:
-    """Best wall and best CPU seconds of ``fn()`` over ``repeat`` runs."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    return min(wall), min(cpu)
 
 
 def _make_sources(src: Path, shards: int, scenes: int) -> None:
@@ -81,12 +70,12 @@ def run(shards: int, scenes: int, work: Path) -> dict[str, Any]:
         "open_verify": lambda: open_cache(cache, verify=True),
         "scenegraph_verify": lambda: verify_caches(cache),
     }.items():
-        wall, cpu = _best(fn)
+        wall, cpu = best_of(fn)
         out[name] = {"wall_s": wall, "cpu_s": cpu, "wall_s_per_gb": wall / gb,
                      "cpu_s_per_gb": cpu / gb}  # fmt: skip
     opened = open_cache(cache)
     n = len(opened)
-    wall, cpu = _best(lambda: [opened[i] for i in range(n)])
+    wall, cpu = best_of(lambda: [opened[i] for i in range(n)])
     out["read_checked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}
 
     # the same decode as opened[i] without the per-scene checks, through the documented layout
@@ -98,7 +87,7 @@ def run(shards: int, scenes: int, work: Path) -> dict[str, Any]:
         for i in range(n):
             batch_to_graph(readers[i // scenes].get_batch(i % scenes), shapes)
 
-    wall, cpu = _best(unchecked)
+    wall, cpu = best_of(unchecked)
     out["read_unchecked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}
     return out
 

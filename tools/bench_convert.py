@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+from _timing import cpu_model, timed_runs
 from womd_io.codec import decode_scenario, decode_scenario_columns, decode_scenario_generic
 from womd_io.convert import convert
 from womd_io.proto import scenario_pb2
@@ -47,45 +48,23 @@ SAMPLE = "womd/motion_data_one_scenario.tfrecord"
 HEADING = "## womd_io conversion"
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def timed(fn, repeat: int) -> tuple[list[float], list[float]]:
-    """(wall seconds, CPU seconds) of ``repeat`` calls."""
-    walls, cpus = [], []
-    for _ in range(repeat):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        walls.append(time.perf_counter() - w)
-        cpus.append(time.process_time() - c)
-    return walls, cpus
-
-
 def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
     """Median CPU milliseconds per scene of each stage, on ``payloads``."""
     n = len(payloads)
     out: dict[str, float] = {}
-    _, c = timed(lambda: [decode_scenario_columns(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [decode_scenario_columns(p) for p in payloads], repeat)
     out["decode (fast path, columns)"] = statistics.median(c) / n * 1e3
-    _, c = timed(lambda: [decode_scenario(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [decode_scenario(p) for p in payloads], repeat)
     out["decode_scenario (fast path, objects)"] = statistics.median(c) / n * 1e3
-    _, c = timed(lambda: [scenario_pb2.Scenario.FromString(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [scenario_pb2.Scenario.FromString(p) for p in payloads], repeat)
     out["upb parse only (floor)"] = statistics.median(c) / n * 1e3
     few = payloads[: max(1, min(n, 10))]
-    _, c = timed(lambda: [decode_scenario_generic(p) for p in few], 1)
+    _, c = timed_runs(lambda: [decode_scenario_generic(p) for p in few], 1)
     out["decode_scenario_generic (upb, field by field)"] = c[0] / len(few) * 1e3
     parts = [decode_scenario_columns(p) for p in payloads]
     scns = [s for s, _ in parts]
     cols = [m for _, m in parts]
-    _, c = timed(lambda: scenarios_to_tables(scns, None, cols), repeat)
+    _, c = timed_runs(lambda: scenarios_to_tables(scns, None, cols), repeat)
     out["build Arrow tables"] = statistics.median(c) / n * 1e3
     tables = scenarios_to_tables(scns, None, cols)
     with tempfile.TemporaryDirectory() as d:
@@ -101,7 +80,7 @@ def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
                     write_statistics=["scenario_id"],
                 )
 
-        _, c = timed(write, repeat)
+        _, c = timed_runs(write, repeat)
     out["write Parquet (zstd 1)"] = statistics.median(c) / n * 1e3
     return out
 

@@ -25,6 +25,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from _timing import timed_runs
+
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT.parent / "shared" / "data" / "womd" / "motion_data_one_scenario.tfrecord"
 
@@ -40,12 +42,7 @@ def _shards(d: Path, n: int, scenes: int) -> list[Path]:
 
 
 def _time(fn: Any, repeat: int) -> list[float]:
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
+    return timed_runs(fn, repeat)[0]
 
 
 def _summary(times: list[float], scenes: int) -> dict[str, Any]:

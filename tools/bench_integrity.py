@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from _timing import timed_runs
 from womd_io.convert import convert
 from womd_io.reader import dataset_shards, read_scenarios
 from womd_io.shards import verify_dataset
@@ -24,12 +25,8 @@ from womd_io.tfrecord import iter_records, write_records
 
 
 def timed(fn: Callable[[], object], repeat: int = 3) -> float:
-    runs = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t0)
-    return statistics.median(runs)
+    """Median wall seconds of ``repeat`` calls."""
+    return statistics.median(timed_runs(fn, repeat)[0])
 
 
 def main() -> None:

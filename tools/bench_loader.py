@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from bench_preprocess import SAMPLE, _data_root, cpu_model, real_payloads, synthetic_payloads
+from _timing import machine_meta, write_report
+from bench_preprocess import input_payloads
 from bench_preprocess import write_shard as write_tfrecord
 from scenegraph import GraphConfig, build_cache
 from sparmodel import SceneDataset, make_loader
@@ -144,15 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     with tempfile.TemporaryDirectory(prefix="bench_loader_") as tmp:
         work = Path(tmp)
-        caches = []
-        sample = _data_root() / SAMPLE
-        if args.real_scenes > 0 and sample.is_file():
-            payloads = real_payloads(sample, args.real_scenes)
-            caches.append((f"real x{args.real_scenes}", make_cache("real", payloads, work)))
-        if args.synth_scenes > 0:
-            payloads = synthetic_payloads(args.synth_scenes, 0)
-            name = f"synthetic {args.synth_scenes}"
-            caches.append((name, make_cache("synth", payloads, work)))
+        caches = [
+            (name, make_cache(name.split()[0], payloads, work))
+            for name, payloads in input_payloads(args.real_scenes, args.synth_scenes)
+        ]
         for name, cache in caches:
             for w in args.workers:
                 runs = [run(cache, w, args.batch, args.batches) for _ in range(args.repeat)]
@@ -161,14 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                 best["wall_scenes_per_s_steady"] = max(r["wall_scenes_per_s_steady"] for r in runs)
                 print(json.dumps(best), file=sys.stderr)
                 results.append(best)
-    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__,
-            "load_start": load0, "load_end": os.getloadavg()[0], "paper_rate": PAPER_RATE}  # fmt: skip
-    table = markdown(results)
-    print(f"{meta}\n\n{table}")
-    if args.markdown is not None:
-        args.markdown.write_text(table)
-    if args.json is not None:
-        args.json.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+    meta = machine_meta(load0, torch=torch.__version__, paper_rate=PAPER_RATE)
+    write_report(meta, results, markdown(results), args.markdown, args.json)
     return 0
 
 

@@ -58,6 +58,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from _timing import cpu_model
 from google.protobuf.internal import api_implementation
 from womd_io.proto import scenario_pb2
 from womd_io.tfrecord import iter_records, write_records
@@ -68,16 +69,6 @@ SAMPLE = Path("womd") / "motion_data_one_scenario.tfrecord"
 def _data_root() -> Path:
     env = os.environ.get("SPARSCENE_DATA")
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 @dataclass
@@ -153,6 +144,20 @@ def synthetic_payloads(n: int, seed: int) -> list[bytes]:
     return [
         scenario_to_proto(generate_scenario(seed, index=i)).SerializeToString() for i in range(n)
     ]
+
+
+def input_payloads(real: int, synth: int, seed: int = 0) -> list[tuple[str, list[bytes]]]:
+    """The benchmark inputs ``(name, payloads)``: ``real`` copies of the real sample (skipped,
+    saying so, when it is absent) and ``synth`` synthetic scenes of ``seed``; 0 leaves one out."""
+    out = []
+    sample = _data_root() / SAMPLE
+    if real > 0 and sample.is_file():
+        out.append((f"real x{real}", real_payloads(sample, real)))
+    elif real > 0:
+        print(f"real sample not found at {sample}; skipped", file=sys.stderr)
+    if synth > 0:
+        out.append((f"synthetic {synth}", synthetic_payloads(synth, seed)))
+    return out
 
 
 def write_shard(folder: Path, payloads: list[bytes]) -> Path:

@@ -36,8 +36,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -46,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _study import mean_std, save_json
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -292,19 +291,6 @@ def _load(path: Path) -> dict[str, Any]:
     return {"runs": {}, "reference": None, "setup": {}}
 
 
-def _save(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n")
-    os.replace(tmp, path)
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v)}")
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--train-normal", type=int, default=40, help="normal training scenes")
@@ -347,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data + graphs: {time.perf_counter() - t0:.0f} s", flush=True)
     if data.get("reference") is None:
         data["reference"] = oracle_and_cv(_DATA["heldout"])
-        _save(args.out, data)
+        save_json(args.out, data)
     # the three variants first (seed by seed), the decoder option last
     variants = [r for r in args.runs if ":" not in r]
     options = [r for r in args.runs if ":" in r]
@@ -364,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
             r, s = futs[fut]
             rec = fut.result()
             data["runs"][run_key(r, s)] = rec
-            _save(args.out, data)
+            save_json(args.out, data)
             m = rec["metrics"]
             groups = " ".join(f"{g} {v['min_fde']:.3f}" for g, v in m.items())
             print(f"[{k + 1}/{len(todo)}] {run_key(r, s)}: minFDE@8s {groups} "
@@ -373,22 +359,13 @@ def main(argv: list[str] | None = None) -> int:
     data.setdefault("wall_s", {})[time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())] = (
         time.perf_counter() - t0
     )
-    _save(args.out, data)
+    save_json(args.out, data)
     if args.markdown:
         print(markdown(data))
     return 0
 
 
 # --------------------------------------------------------------------------- tables
-
-
-def _ms(values: list[float]) -> str:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
-    if v.size == 0:
-        return "-"
-    if v.size == 1:
-        return f"{v[0]:.3f}"
-    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -416,7 +393,7 @@ def markdown(data: dict[str, Any]) -> str:
             sel = [x for x in runs if x["run"] == r]
             if sel:
                 seeds = ",".join(str(x["seed"]) for x in sorted(sel, key=lambda x: x["seed"]))
-                cells = [_ms([x["metrics"][c][metric] for x in sel]) for c in cols]
+                cells = [mean_std([x["metrics"][c][metric] for x in sel]) for c in cols]
                 lines.append(f"| {r} | {seeds} | " + " | ".join(cells) + " |")
         lines.append("")
     if ref:
@@ -430,11 +407,11 @@ def markdown(data: dict[str, Any]) -> str:
         if not sel:
             continue
         lines.append(f"| {r} | nothing | " + " | ".join(
-            _ms([x["metrics"][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
+            mean_std([x["metrics"][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
         for name in ("no_A2A", "no_TiL"):
             if name in sel[0]["ablate"]:
                 lines.append(f"| {r} | {name[3:]} | " + " | ".join(
-                    _ms([x["ablate"][name][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
+                    mean_std([x["ablate"][name][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
     lines.append("")
     lines += ["### Gradient attribution of the probe agent's endpoint (share of the gradient norm "
               "on the key agent / own inputs; mean over seeds)", "",
@@ -457,11 +434,11 @@ def markdown(data: dict[str, Any]) -> str:
         if sel:
 
             def both(key: str, sel: list[dict[str, Any]] = sel) -> str:
-                return " / ".join(_ms([x["smoothness"][g][key] for x in sel
+                return " / ".join(mean_std([x["smoothness"][g][key] for x in sel
                                        if g in x["smoothness"]]) for g in ("normal", "probes"))  # fmt: skip
 
             lines.append(
-                f"| {r} | {_ms([x['metrics']['overall']['min_fde'] for x in sel])} | "
+                f"| {r} | {mean_std([x['metrics']['overall']['min_fde'] for x in sel])} | "
                 f"{both('jerk_pred')} | {both('jerk_gt')} | {both('endpoint_spread')} | "
                 f"{np.mean([x['train_s'] for x in sel]):.0f} |"
             )

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import json
 import os
 import pstats
 import resource
@@ -41,7 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow.parquet as pq
-from bench_preprocess import SAMPLE, _data_root, cpu_model, real_payloads, synthetic_payloads
+from _timing import best_of, machine_meta, write_report
+from bench_preprocess import input_payloads
 from bench_preprocess import write_shard as write_tfrecord
 from scenegraph import GraphConfig, build_cache, build_scene_graph, write_shard
 from womd_io import read_scenarios
@@ -58,12 +58,7 @@ PROFILED = {
 
 def cpu_best(fn: Callable[[], Any], repeat: int) -> float:
     """Lowest process CPU seconds of ``repeat`` calls."""
-    best = float("inf")
-    for _ in range(repeat):
-        c = time.process_time()
-        fn()
-        best = min(best, time.process_time() - c)
-    return best
+    return best_of(fn, repeat)[1]
 
 
 def read_tables(pq_dir: Path) -> None:
@@ -210,27 +205,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", type=Path, default=None)
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
-    results = []
     with tempfile.TemporaryDirectory(prefix="profile_build_") as tmp:
         work = Path(tmp)
-        sample = _data_root() / SAMPLE
-        if args.real_scenes > 0 and sample.is_file():
-            payloads = real_payloads(sample, args.real_scenes)
-            results.append(bench_input(f"real x{args.real_scenes}", payloads, work, args.repeat))
-        elif args.real_scenes > 0:
-            print(f"real sample not found at {sample}; skipped", file=sys.stderr)
-        if args.synth_scenes > 0:
-            payloads = synthetic_payloads(args.synth_scenes, args.synth_seed)
-            name = f"synthetic {args.synth_scenes}"
-            results.append(bench_input(name, payloads, work, args.repeat))
-    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "load_start": load0,
-            "load_end": os.getloadavg()[0]}  # fmt: skip
-    table = markdown(results)
-    print(f"{meta}\n\n{table}")
-    if args.markdown is not None:
-        args.markdown.write_text(table)
-    if args.json is not None:
-        args.json.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+        results = [
+            bench_input(name, payloads, work, args.repeat)
+            for name, payloads in input_payloads(
+                args.real_scenes, args.synth_scenes, args.synth_seed
+            )
+        ]
+    write_report(machine_meta(load0), results, markdown(results), args.markdown, args.json)
     return 0
 
 
