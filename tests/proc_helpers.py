@@ -1,32 +1,41 @@
-"""Process helpers for kill -9 tests: wait for a condition, find a process's descendants and
-tell whether they are still alive (from /proc)."""
+"""Helpers for kill -9 and engine tests: wait for a condition, find processes from /proc (the
+descendants of a pid, those naming a string), tell whether they are still alive, and read the
+files a run leaves behind."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 
-def wait_for(cond: object, timeout: float = 120.0) -> bool:
+def wait_for(cond: Callable[[], object], timeout: float = 120.0) -> bool:
     deadline = time.time() + timeout
     while time.time() < deadline:
-        if cond():  # type: ignore[operator]
+        if cond():
             return True
         time.sleep(0.01)
     return False
 
 
+def _stat_fields(pid: int | str) -> list[str]:
+    """``/proc/PID/stat`` after the command name: ``[state, ppid, ...]`` (OSError when gone)."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+
+
+def _pids() -> list[int]:
+    return [int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit()]
+
+
 def descendants(pid: int) -> set[int]:
     """Every live descendant of ``pid`` (from /proc)."""
     children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
+    for p in _pids():
         try:
-            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            ppid = int(_stat_fields(p)[1])
         except (OSError, IndexError, ValueError):
             continue
-        children.setdefault(ppid, []).append(int(d.name))
+        children.setdefault(ppid, []).append(p)
     out: set[int] = set()
     todo = [pid]
     while todo:
@@ -38,7 +47,42 @@ def descendants(pid: int) -> set[int]:
 
 def alive(pid: int) -> bool:
     try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
+        state = _stat_fields(pid)[0]
+    except (OSError, IndexError):
         return False
-    return state != "Z"
+    return state not in ("Z", "X")
+
+
+def processes_naming(text: str) -> list[int]:
+    """Pids of live processes whose command line contains ``text``."""
+    out = []
+    for p in _pids():
+        try:
+            named = text.encode() in Path(f"/proc/{p}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if named and alive(p):
+            out.append(p)
+    return out
+
+
+def still_alive(pids: Iterable[int], timeout: float = 20.0) -> list[bytes]:
+    """Wait up to ``timeout`` s for every one of ``pids`` to exit; the command lines of those
+    still alive then (empty when all exited), for the assertion message."""
+    pids = list(pids)
+    wait_for(lambda: not any(alive(p) for p in pids), timeout=timeout)
+    out = []
+    for p in pids:
+        if alive(p):
+            try:
+                out.append(Path(f"/proc/{p}/cmdline").read_bytes())
+            except OSError:
+                continue
+    return out
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` (temporary files included) by relative path, with its bytes."""
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }

@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import json
+import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +14,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tools"))
 
+import _study  # noqa: E402
+import _timing  # noqa: E402
 import bench_loader  # noqa: E402
 import bench_preprocess as bp  # noqa: E402
 from womd_io.proto import scenario_pb2  # noqa: E402
@@ -63,3 +68,45 @@ def test_report_ratios_and_startup() -> None:
     assert mtr_line.endswith("| 8.00x |")  # 1600 ms / 200 ms per scene after start-up
     floor_line = next(x for x in lines if "upb parse floor" in x)
     assert "| 2.00 | - | - |" in floor_line  # no start-up in this process
+
+
+def test_timing_helpers_measure_each_call_and_keep_the_lowest(tmp_path: Path) -> None:
+    calls: list[float] = []
+
+    def spin() -> None:  # CPU work that grows with each call
+        calls.append(time.perf_counter())
+        end = time.process_time() + 0.01 * len(calls)
+        while time.process_time() < end:
+            pass
+
+    walls, cpus = _timing.timed_runs(spin, 3)
+    assert len(calls) == 3 and len(walls) == len(cpus) == 3
+    assert all(c >= 0.01 * (k + 1) - 1e-3 for k, c in enumerate(cpus))
+    assert all(w >= c * 0.5 for w, c in zip(walls, cpus, strict=True))
+    calls.clear()
+    wall, cpu = _timing.best_of(spin, 2)
+    assert 0.01 - 1e-3 <= cpu < 0.02 and wall > 0 and len(calls) == 2
+
+
+def test_report_meta_and_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    meta = _timing.machine_meta(1.5, before="main")
+    assert list(meta) == ["cpu", "cores", "before", "load_start", "load_end"]
+    assert meta["cores"] == os.cpu_count() and meta["load_start"] == 1.5 and meta["cpu"]
+    table = "| a |\n| --- |\n| 1 |\n"
+    _timing.write_report(meta, [{"a": 1}], table, tmp_path / "t.md", tmp_path / "t.json")
+    assert (tmp_path / "t.md").read_text() == table
+    assert json.loads((tmp_path / "t.json").read_text()) == {"meta": meta, "results": [{"a": 1}]}
+    assert capsys.readouterr().out == f"{meta}\n\n{table}\n"
+
+
+def test_study_cells_and_results_json(tmp_path: Path) -> None:
+    assert _study.mean_std([]) == "-" and _study.mean_std([None, float("nan")]) == "-"
+    assert _study.mean_std([1.23456, None]) == "1.235"
+    assert _study.mean_std([1.0, 2.0, 3.0, float("inf")]) == "2.000 ± 1.000"
+    path = tmp_path / "sub" / "study.json"
+    _study.save_json(path, {"b": np.float32(0.5), "a": [np.int64(3)]})
+    assert path.read_text() == '{\n "a": [\n  3\n ],\n "b": 0.5\n}\n'
+    assert sorted(p.name for p in path.parent.iterdir()) == ["study.json"]  # no temp left
+    with pytest.raises(TypeError, match="not JSON serialisable"):
+        _study.save_json(path, {"x": object()})
+    assert json.loads(path.read_text()) == {"a": [3], "b": 0.5}  # the old file stays whole

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from proc_helpers import tree_bytes
 from scenegraph.cache import build_cache
 from scenegraph.config import GraphConfig
 from sg_scenes import random_scenario
@@ -19,12 +20,6 @@ from womd_io.tfrecord import write_records
 
 CFG = GraphConfig(radius=8.0, strategy="OF")
 ARGS = ["--radius", "8", "--strategy", "OF", "--no-progress"]
-
-
-def snapshot(root: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 def _build(src: Path, out: Path, *extra: str) -> subprocess.Popen[str]:
@@ -55,7 +50,7 @@ def test_two_builders_one_killed_mid_shard_then_rerun(tmp_path: Path) -> None:
         scenes = [random_scenario(100 * k + i, num_lanes=24, num_agents=16) for i in range(12)]
         write_records(src / f"{k}.tfrecord", [encode_scenario(s) for s in scenes])
     build_cache(src, tmp_path / "clean", CFG)
-    want = snapshot(tmp_path / "clean")
+    want = tree_bytes(tmp_path / "clean")
 
     out = tmp_path / "shared"
     cache = out / CFG.config_hash()[:16]
@@ -72,7 +67,7 @@ def test_two_builders_one_killed_mid_shard_then_rerun(tmp_path: Path) -> None:
     rerun = _build(src, out, "--shard-index", "1", "--num-shards", "2")
     _, err = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, err
-    assert snapshot(out) == want  # byte-identical shards, sidecars and manifest; no temps
+    assert tree_bytes(out) == want  # byte-identical shards, sidecars and manifest; no temps
 
 
 @pytest.mark.slow
@@ -80,7 +75,7 @@ def test_two_builders_one_killed_mid_shard_then_rerun(tmp_path: Path) -> None:
 def test_kill_9_with_workers_leaves_no_processes(tmp_path: Path) -> None:
     """`build --workers 2` killed with SIGKILL mid-shard: its spawned workers (and the resource
     tracker) exit too (``womd_io.workers.exit_with_parent``), and a rerun finishes the cache."""
-    from proc_helpers import alive, descendants, wait_for
+    from proc_helpers import descendants, still_alive, wait_for
 
     src = tmp_path / "src"
     src.mkdir()
@@ -103,12 +98,11 @@ def test_kill_9_with_workers_leaves_no_processes(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     assert len(seen) >= 2, "the build started no worker processes"
-    assert wait_for(lambda: not any(alive(p) for p in seen), timeout=20), [
-        Path(f"/proc/{p}/cmdline").read_bytes() for p in seen if alive(p)
-    ]
+    left = still_alive(seen, timeout=20)
+    assert not left, left
     rerun = _build(src, out)
     _, err = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, err
     clean = tmp_path / "clean"
     build_cache(src, clean, CFG)
-    assert snapshot(out) == snapshot(clean)
+    assert tree_bytes(out) == tree_bytes(clean)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from proc_helpers import tree_bytes
 from scenegraph.build import build_scene_graph
 from scenegraph.cache import CacheError, GraphCache, build_cache, open_cache, read_manifest
 from scenegraph.config import GraphConfig
@@ -24,13 +25,6 @@ from womd_io.tfrecord import write_records
 
 CFG = GraphConfig(radius=8.0, strategy="OF")
 SEEDS = range(12)
-
-
-def snapshot(root: Path) -> dict[str, bytes]:
-    """Every file under ``root`` (relative name -> bytes)."""
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 def temps(root: Path) -> list[Path]:
@@ -50,7 +44,7 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list]:
 def clean(source, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, bytes]]:  # type: ignore[no-untyped-def]
     out = tmp_path_factory.mktemp("clean")
     build_cache(source[0], out, CFG)
-    return out, snapshot(out)
+    return out, tree_bytes(out)
 
 
 def _copy(clean_root: Path, dst: Path) -> Path:
@@ -109,7 +103,7 @@ def test_flipped_shard_bytes_are_caught_and_rebuilt(source, clean, tmp_path, see
         _read_all_checked(opened, "shard-00001.arrow")
     assert not verify_caches(tmp_path / "out").ok
     build_cache(source[0], tmp_path / "out", CFG)  # the rebuild notices (CRC) and rewrites it
-    assert snapshot(tmp_path / "out") == want
+    assert tree_bytes(tmp_path / "out") == want
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -120,7 +114,7 @@ def test_truncated_shard_is_caught_and_rebuilt(source, clean, tmp_path, seed) ->
     with pytest.raises(CacheError, match=r"shard-00002\.arrow: \d+ bytes, its sidecar records"):
         open_cache(cache)
     build_cache(source[0], tmp_path / "out", CFG)
-    assert snapshot(tmp_path / "out") == want
+    assert tree_bytes(tmp_path / "out") == want
 
 
 @pytest.mark.parametrize("seed", SEEDS)
@@ -140,7 +134,7 @@ def test_damaged_json_is_one_named_error_and_rebuilt(
     else:  # the damage left valid JSON with a matching seal: impossible for a flip of a byte
         pytest.fail(f"damaged {name} opened as {len(opened)} scenes")
     build_cache(source[0], tmp_path / "out", CFG)
-    assert snapshot(tmp_path / "out") == want
+    assert tree_bytes(tmp_path / "out") == want
 
 
 def test_corrupt_index_never_reaches_the_model(source, clean, tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -181,7 +175,7 @@ def test_dead_temps_are_removed_live_ones_kept(source, clean, tmp_path) -> None:
     assert not dead_tmp.exists() and live_tmp.exists() and old_style.exists()
     for p in (live_tmp, old_style):
         p.unlink()
-    assert snapshot(tmp_path / "out") == want
+    assert tree_bytes(tmp_path / "out") == want
 
 
 def test_allow_partial_serves_the_intact_shards(source, clean, tmp_path, caplog) -> None:  # type: ignore[no-untyped-def]
@@ -240,7 +234,7 @@ def test_old_schema_cache_is_one_line_error(source, clean, tmp_path) -> None:  #
         del old["seal"]
         side.write_text(json.dumps(old))
     build_cache(source[0], tmp_path / "out", CFG)  # rebuilds every shard in the new layout
-    assert snapshot(tmp_path / "out") == want
+    assert tree_bytes(tmp_path / "out") == want
 
 
 def test_on_error_skip_lists_scenes(tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import crc32c
 import pytest
-from proc_helpers import alive, descendants, wait_for
+from proc_helpers import descendants, still_alive, tree_bytes, wait_for
 from womd_helpers import assert_scenarios_equal
 from womd_io import convert, read_scenarios, read_tfrecord_scenarios
 from womd_io.atomic import temp_name
@@ -67,13 +67,6 @@ def clean(tmp_path_factory: pytest.TempPathFactory, sources: list[Path]) -> Path
     out = tmp_path_factory.mktemp("clean") / "pq"
     assert convert(sources, out, progress=False).exit_code == 0
     return out
-
-
-def tree_bytes(root: Path) -> dict[str, bytes]:
-    """Every file under ``root`` (temps included) by relative path."""
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
 
 
 def temps(root: Path) -> list[Path]:
@@ -137,9 +130,8 @@ def test_kill_9_with_workers_leaves_no_processes_and_no_temps(
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
     assert seen, "the converter started no worker processes"
-    assert wait_for(lambda: not any(alive(p) for p in seen), timeout=20), [
-        Path(f"/proc/{p}/cmdline").read_bytes() for p in seen if alive(p)
-    ]
+    left = still_alive(seen, timeout=20)
+    assert not left, left
     rep = convert(sources, out, progress=False)
     assert rep.exit_code == 0
     assert temps(out) == []

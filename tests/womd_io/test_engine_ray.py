@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from proc_helpers import processes_naming, tree_bytes
 from womd_io import convert
 from womd_io.convert import ShardJob, ShardResult, convert_job
 from womd_io.engine import Engine, EngineKind, import_ray, run
@@ -23,22 +24,6 @@ ray = pytest.importorskip("ray", reason="Ray is in the dev group; install it wit
 NAMES = [f"training.tfrecord-0000{i}-of-00004" for i in range(4)]
 
 
-def _session_processes(session: str) -> list[int]:
-    """Pids of live processes whose command line names this Ray session's folder."""
-    pids = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes()
-            state = (d / "stat").read_text().rsplit(")", 1)[-1].split()[0]
-        except OSError:
-            continue
-        if session.encode() in cmd and state not in ("Z", "X"):
-            pids.append(int(d.name))
-    return pids
-
-
 @pytest.fixture(scope="module")
 def local_ray() -> Iterator[Any]:
     ray_mod = import_ray()
@@ -46,13 +31,13 @@ def local_ray() -> Iterator[Any]:
     # the kill test's task function lives in this test module, which workers cannot import
     ray_mod.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     session = Path(ray_mod._private.worker.global_worker.node.get_session_dir_path()).name
-    assert _session_processes(session), "the Ray session's processes should be visible"
+    assert processes_naming(session), "the Ray session's processes should be visible"
     yield ray_mod
     ray_mod.shutdown()
     deadline = time.monotonic() + 20
-    while _session_processes(session) and time.monotonic() < deadline:
+    while processes_naming(session) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _session_processes(session), "Ray processes left after shutdown"
+    assert not processes_naming(session), "Ray processes left after shutdown"
 
 
 @pytest.fixture(scope="module")
@@ -70,19 +55,12 @@ def local_out(tmp_path_factory: pytest.TempPathFactory, shards: list[Path]) -> P
     return out
 
 
-def tree(root: Path) -> dict[str, bytes]:
-    """Every file under ``root`` (temporary files included) with its bytes."""
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
-
-
 def test_ray_engine_gives_the_local_bytes(
     local_ray: Any, shards: list[Path], local_out: Path, tmp_path: Path
 ) -> None:
     rep = convert(shards, tmp_path / "pq", workers=2, engine="ray", progress=False)
     assert rep.exit_code == 0 and [s.status for s in rep.shards] == ["done"] * 4
-    assert tree(tmp_path / "pq") == tree(local_out)
+    assert tree_bytes(tmp_path / "pq") == tree_bytes(local_out)
 
 
 def _kill_first_attempt(job: ShardJob, progress: Any) -> ShardResult:
@@ -122,7 +100,7 @@ def test_worker_killed_mid_shard_is_retried_identically(
     assert any(".tmp-" in p.name for p in out.rglob("*"))  # and left its temps
     # the dead workers' temps are what the next convert run sweeps; then the bytes match
     assert convert(shards, out, batch_size=1, progress=False).exit_code == 0
-    assert tree(out) == tree(ref)
+    assert tree_bytes(out) == tree_bytes(ref)
 
 
 def test_ray_progress_arrives_while_it_runs(
@@ -185,4 +163,4 @@ def test_cli_engine_ray(
     res = CliRunner().invoke(app, [*args, "--workers", "2", "--no-progress"])
     assert res.exit_code == 0, res.output
     assert "4 shards converted (10 scenarios" in res.output
-    assert tree(tmp_path / "pq") == tree(local_out)
+    assert tree_bytes(tmp_path / "pq") == tree_bytes(local_out)
