@@ -33,3 +33,9 @@ def mean_std(values: list[float | None]) -> str:
     if v.size == 1:
         return f"{v[0]:.3f}"
     return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
+
+
+def setup_lines(data: dict[str, Any]) -> list[str]:
+    """The closing ``Setup: key value, ...`` line of a study's tables (none without a setup)."""
+    setup = data.get("setup", {})
+    return ["Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items())] if setup else []

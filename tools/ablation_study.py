@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _study import mean_std, save_json
+from _study import mean_std, save_json, setup_lines
 
 VARIANTS = ("AL+G2", "AL+G12", "full")
 RADII = (5.0, 10.0, 30.0, 50.0)
@@ -420,9 +420,7 @@ def markdown(data: dict[str, Any]) -> str:
           [(r, "OFF") for r in RADII], "radius")  # fmt: skip
     sweep("Strategy sweep (full, radius 10 m): mean edges per held-out scene and errors",
           [(10.0, s) for s in STRATEGIES], "strategy")  # fmt: skip
-    setup = data.get("setup", {})
-    if setup:
-        lines.append("Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items()))
+    lines += setup_lines(data)
     return "\n".join(lines)
 
 

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _study import mean_std, save_json
+from _study import mean_std, save_json, setup_lines
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -455,9 +455,7 @@ def markdown(data: dict[str, Any]) -> str:
                                       for c in (*fams, "overall")) if m else "-")  # fmt: skip
             lines.append(f"| {s} | " + " | ".join(row) + " |")
         lines.append("")
-    setup = data.get("setup", {})
-    if setup:
-        lines.append("Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items()))
+    lines += setup_lines(data)
     return "\n".join(lines)
 
 

@@ -110,3 +110,7 @@ def test_study_cells_and_results_json(tmp_path: Path) -> None:
     with pytest.raises(TypeError, match="not JSON serialisable"):
         _study.save_json(path, {"x": object()})
     assert json.loads(path.read_text()) == {"a": [3], "b": 0.5}  # the old file stays whole
+    assert _study.setup_lines({"setup": {"steps": 500, "lr": 0.001}}) == [
+        "Setup: steps 500, lr 0.001"
+    ]
+    assert _study.setup_lines({"setup": {}}) == _study.setup_lines({}) == []

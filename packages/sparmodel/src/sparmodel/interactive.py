@@ -17,12 +17,12 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
-from sparmodel.predictions import STEPS_2HZ, Predictions, set_checked_fields
+from sparmodel.predictions import STEPS_2HZ, PredictionArrays, Predictions
 
 if TYPE_CHECKING:
     from womd_io.scenario import Scenario
@@ -37,29 +37,18 @@ class InteractionError(ValueError):
 
 
 @dataclass(frozen=True)
-class JointPredictions:
+class JointPredictions(PredictionArrays):
     """Joint predictions of ``G`` agent pairs.
 
     ``scenario_id`` ``[G]``, ``object_id`` ``[G, 2]`` int64, ``trajectories`` ``[G, M, 2, T, 2]``
     float64 global (mode, agent, step, xy), ``scores`` ``[G, M]`` float32, ``steps`` ``[T]``.
     """
 
-    scenario_id: tuple[str, ...]
-    object_id: npt.NDArray[np.int64]
-    trajectories: F64
-    scores: npt.NDArray[np.float32]
-    steps: npt.NDArray[np.int16]
-
-    def __post_init__(self) -> None:
-        set_checked_fields(self, agents=NUM_AGENTS)
+    AGENTS: ClassVar[int | None] = NUM_AGENTS
 
     @property
     def num_groups(self) -> int:
         return int(self.trajectories.shape[0])
-
-    @property
-    def num_modes(self) -> int:
-        return int(self.trajectories.shape[1])
 
     def to_2hz(self) -> JointPredictions:
         """The 16 challenge steps (15, 20, ..., 90)."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -29,8 +29,6 @@ from womd_io.atomic import atomic_path
 
 if TYPE_CHECKING:
     from scenegraph.graph import SceneGraph
-
-    from sparmodel.interactive import JointPredictions
 
 F64 = npt.NDArray[np.float64]
 
@@ -54,13 +52,10 @@ PREDICTION_SCHEMA = pa.schema(
 
 
 @dataclass(frozen=True)
-class Predictions:
-    """Multi-modal predictions of ``K`` objects.
-
-    ``scenario_id`` ``[K]`` (tuple of str), ``object_id`` ``[K]`` int64, ``trajectories``
-    ``[K, M, T, 2]`` float64 global, ``scores`` ``[K, M]`` float32, ``steps`` ``[T]`` int16 scenario
-    time steps of the trajectory points (``STEPS_10HZ`` or ``STEPS_2HZ``).
-    """
+class PredictionArrays:
+    """The arrays of marginal (:class:`Predictions`) and joint
+    (:class:`~sparmodel.interactive.JointPredictions`) predictions, checked and stored with
+    their dtypes by :func:`set_checked_fields`; ``AGENTS`` agents per row (None: one object)."""
 
     scenario_id: tuple[str, ...]
     object_id: npt.NDArray[np.int64]
@@ -68,16 +63,28 @@ class Predictions:
     scores: npt.NDArray[np.float32]
     steps: npt.NDArray[np.int16]
 
-    def __post_init__(self) -> None:
-        set_checked_fields(self, agents=None)
+    AGENTS: ClassVar[int | None] = None
 
-    @property
-    def num_objects(self) -> int:
-        return int(self.trajectories.shape[0])
+    def __post_init__(self) -> None:
+        set_checked_fields(self, agents=self.AGENTS)
 
     @property
     def num_modes(self) -> int:
         return int(self.trajectories.shape[1])
+
+
+@dataclass(frozen=True)
+class Predictions(PredictionArrays):
+    """Multi-modal predictions of ``K`` objects.
+
+    ``scenario_id`` ``[K]`` (tuple of str), ``object_id`` ``[K]`` int64, ``trajectories``
+    ``[K, M, T, 2]`` float64 global, ``scores`` ``[K, M]`` float32, ``steps`` ``[T]`` int16 scenario
+    time steps of the trajectory points (``STEPS_10HZ`` or ``STEPS_2HZ``).
+    """
+
+    @property
+    def num_objects(self) -> int:
+        return int(self.trajectories.shape[0])
 
     def keys(self) -> list[tuple[str, int]]:
         """``(scenario_id, object_id)`` of every object."""
@@ -132,7 +139,7 @@ class Predictions:
         )
 
 
-def set_checked_fields(pred: Predictions | JointPredictions, agents: int | None) -> None:
+def set_checked_fields(pred: PredictionArrays, agents: int | None) -> None:
     """Check the fields of a (frozen) :class:`Predictions` (``agents=None``) or
     :class:`~sparmodel.interactive.JointPredictions` (``agents`` per group) and store them with
     their dtypes; ValueError naming the first bad field, or the first object with a non-finite
