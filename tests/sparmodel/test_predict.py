@@ -136,6 +136,13 @@ def test_marginal_and_joint_predictions_share_one_field_check(agents: int | None
     who = "object 1" if agents is None else "objects [2, 3]"
     with pytest.raises(ValueError, match=re.escape(f"scenario t {who}: non-finite trajectory")):
         make(trajectories=bad)
+    both = type(p).concat([p, make(scenario_id=("u", "v"))])
+    assert type(both) is type(p) and both.scenario_id == ("s", "t", "u", "v")
+    assert both.trajectories.shape == (4, 3, *a, 16, 2)
+    with pytest.raises(ValueError, match="differ in steps or number of modes"):
+        type(p).concat([p, make(steps=STEPS_2HZ + 1)])
+    with pytest.raises(ValueError, match="nothing to concatenate"):
+        type(p).concat([])
 
 
 def test_predictions_from_graph_keeps_tracks_to_predict_in_global_frame() -> None:

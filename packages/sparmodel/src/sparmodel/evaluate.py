@@ -447,7 +447,7 @@ def evaluate_model(
     ``scenarios`` when given (exact; the scenarios of the cache are taken from them) or the
     graphs' own futures (approximate headings). ``interactive`` scores the joint modes of each
     scene's two agents (:func:`sparmodel.interactive.joint_from_marginal`)."""
-    from sparmodel.interactive import concat_joint, joint_from_predictions, required_pairs
+    from sparmodel.interactive import JointPredictions, joint_from_predictions, required_pairs
     from sparmodel.predict import predict_graphs
 
     if scenarios is None:
@@ -471,7 +471,7 @@ def evaluate_model(
         scns = [s for s in scenarios if s.scenario_id in ids]
         if not interactive:
             return evaluate_predictions(allp, scns, config, with_map=with_map)
-        joint = concat_joint([joint_from_predictions(allp, required_pairs(scns))])
+        joint = JointPredictions.concat([joint_from_predictions(allp, required_pairs(scns))])
         return evaluate_joint_predictions(joint, scns, config, with_map=with_map)
     if not with_future:
         raise NoGroundTruthError(_NO_FUTURES)

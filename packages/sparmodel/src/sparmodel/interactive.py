@@ -15,7 +15,7 @@ comparable across scenes, which mAP needs). See ``docs/metrics.md`` for why not 
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
@@ -144,18 +144,6 @@ def joint_from_predictions(
         trajectories=traj,
         scores=score,
         steps=preds.steps,
-    )
-
-
-def concat_joint(parts: Sequence[JointPredictions]) -> JointPredictions:
-    if not parts:
-        raise ValueError("nothing to concatenate")
-    return JointPredictions(
-        scenario_id=tuple(s for p in parts for s in p.scenario_id),
-        object_id=np.concatenate([p.object_id for p in parts]),
-        trajectories=np.concatenate([p.trajectories for p in parts]),
-        scores=np.concatenate([p.scores for p in parts]),
-        steps=parts[0].steps,
     )
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -72,6 +72,22 @@ class PredictionArrays:
     def num_modes(self) -> int:
         return int(self.trajectories.shape[1])
 
+    @classmethod
+    def concat(cls, parts: Sequence[Self]) -> Self:
+        """The rows of ``parts`` in order; they must share steps and the number of modes."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        steps, modes = parts[0].steps, parts[0].num_modes
+        if any(not np.array_equal(p.steps, steps) or p.num_modes != modes for p in parts):
+            raise ValueError("predictions to concatenate differ in steps or number of modes")
+        return cls(
+            scenario_id=tuple(s for p in parts for s in p.scenario_id),
+            object_id=np.concatenate([p.object_id for p in parts]),
+            trajectories=np.concatenate([p.trajectories for p in parts]),
+            scores=np.concatenate([p.scores for p in parts]),
+            steps=steps,
+        )
+
 
 @dataclass(frozen=True)
 class Predictions(PredictionArrays):
@@ -119,23 +135,6 @@ class Predictions(PredictionArrays):
             )
         return Predictions(
             self.scenario_id, self.object_id, self.trajectories[:, :, pos], self.scores, STEPS_2HZ
-        )
-
-    @staticmethod
-    def concat(parts: Sequence[Predictions]) -> Predictions:
-        if not parts:
-            raise ValueError("nothing to concatenate")
-        steps = parts[0].steps
-        modes = parts[0].num_modes
-        for p in parts:
-            if not np.array_equal(p.steps, steps) or p.num_modes != modes:
-                raise ValueError("predictions to concatenate differ in steps or number of modes")
-        return Predictions(
-            scenario_id=tuple(s for p in parts for s in p.scenario_id),
-            object_id=np.concatenate([p.object_id for p in parts]),
-            trajectories=np.concatenate([p.trajectories for p in parts]),
-            scores=np.concatenate([p.scores for p in parts]),
-            steps=steps,
         )
 
 
