@@ -29,14 +29,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from womd_io import atomic_write_text
+from _study import mean_std, save_json, setup_lines
 
 VARIANTS = ("AL+G2", "AL+G12", "full")
 RADII = (5.0, 10.0, 30.0, 50.0)
@@ -65,20 +64,6 @@ def _load(path: Path) -> dict[str, Any]:
     if path.exists():
         return json.loads(path.read_text())
     return {"runs": {}, "edges": {}, "cv": None, "setup": {}}
-
-
-def _save(path: Path, data: dict[str, Any]) -> None:
-    atomic_write_text(
-        path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
-    )
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v)}")
 
 
 def run_key(variant: str, radius: float, strategy: str, seed: int) -> str:
@@ -175,20 +160,19 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import torch
-    from scenegraph.collate import collate
-    from scenegraph.config import GraphConfig
-    from scenegraph.stats import COLUMNS, edge_counts
-    from sparmodel.config import ModelConfig
-    from sparmodel.demo import (
+    from scenegraph import EDGE_COUNT_COLUMNS, GraphConfig, collate, edge_counts
+    from sparmodel import (
         BudgetConfig,
+        ModelConfig,
         convert_shards,
+        evaluate_constant_velocity,
+        evaluate_predictions,
         load_graphs,
         predict_all,
         read_parquet_scenarios,
         synthesise_split,
         train_for_budget,
     )
-    from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -218,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     data["setup"] = setup
     if data.get("cv") is None:
         data["cv"] = _metrics_dict(evaluate_constant_velocity(scenarios, with_map=False))
-        _save(args.out, data)
+        save_json(args.out, data)
 
     graphs: dict[tuple[float, str], tuple[list[Any], list[Any]]] = {}
 
@@ -233,8 +217,10 @@ def main(argv: list[str] | None = None) -> int:
             ekey = f"r={radius:g}|{strategy}"
             if ekey not in data["edges"]:
                 counts = edge_counts(collate(g_he)).mean(axis=0)
-                data["edges"][ekey] = {c: float(v) for c, v in zip(COLUMNS, counts, strict=True)}
-                _save(args.out, data)
+                data["edges"][ekey] = {
+                    c: float(v) for c, v in zip(EDGE_COUNT_COLUMNS, counts, strict=True)
+                }
+                save_json(args.out, data)
             print(f"graphs {gcfg.describe()}: {time.perf_counter() - t0:.0f} s", flush=True)
             graphs[key] = (g_tr, g_he)
         return graphs[key]
@@ -257,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         preds = predict_all(model, g_he, 8)
         mm = evaluate_predictions(preds, scenarios, with_map=False)
         if args.save_predictions is not None:
-            from sparmodel.predictions import write_predictions
+            from sparmodel import write_predictions
 
             name = key.replace("|", "_").replace("=", "").replace("+", "")
             write_predictions(args.save_predictions / f"{name}.parquet", preds)
@@ -267,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             "final_loss": float(np.mean(hist.loss[-20:])), "metrics": _metrics_dict(mm),
         }  # fmt: skip
         data["runs"][key] = rec
-        _save(args.out, data)
+        save_json(args.out, data)
         print(
             f"[{k + 1}/{len(todo)}] {key}: minFDE@8s {rec['metrics']['8s']['min_fde']:.3f} m "
             f"(CV {data['cv']['8s']['min_fde']:.3f}) in {train_s:.0f} s", flush=True,
@@ -284,10 +270,14 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
     """minFDE@8s of the vehicles of every saved predictions file, split by the WOMD trajectory
     type of the ground truth and by how far constant velocity misses (a proxy for how much the
     object's future depends on the map and on other agents: braking, queues, turns)."""
-    from sparmodel.baselines_cv import constant_velocity_scenario
-    from sparmodel.demo import read_parquet_scenarios
-    from sparmodel.metrics import GroundTruth, TrajectoryType, object_metrics
-    from sparmodel.predictions import read_predictions
+    from sparmodel import (
+        GroundTruth,
+        TrajectoryType,
+        constant_velocity_scenario,
+        object_metrics,
+        read_parquet_scenarios,
+        read_predictions,
+    )
     from womd_io import ObjectType
 
     scenarios = read_parquet_scenarios(heldout)
@@ -340,15 +330,6 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
 # --------------------------------------------------------------------------- tables
 
 
-def _mean_std(values: list[float]) -> str:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return "-"
-    if v.size == 1:
-        return f"{v[0]:.3f}"
-    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
-
-
 def markdown(data: dict[str, Any]) -> str:
     """The result tables (Markdown) of a results JSON."""
     runs = list(data.get("runs", {}).values())
@@ -374,7 +355,7 @@ def markdown(data: dict[str, Any]) -> str:
         if not sel:
             continue
         cells = " | ".join(
-            " | ".join(_mean_std([r["metrics"][h][m] for r in sel])
+            " | ".join(mean_std([r["metrics"][h][m] for r in sel])
                        for m in ("min_ade", "min_fde", "miss_rate"))
             for h in hz
         )  # fmt: skip
@@ -396,7 +377,7 @@ def markdown(data: dict[str, Any]) -> str:
                and r["strategy"] == "OFF"]  # fmt: skip
         if sel:
             type_cells = [
-                _mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
+                mean_std([r["metrics"]["by_type_8s"].get(t, {}).get("min_fde") for r in sel])
                 for t in types
             ]
             lines.append(f"| {v} | " + " | ".join(type_cells) + " |")
@@ -424,8 +405,8 @@ def markdown(data: dict[str, Any]) -> str:
             if e is None and not rr:
                 continue
             ecells = " | ".join(f"{e[c]:.0f}" if e else "-" for c in RELATIONS)
-            fde = _mean_std([r["metrics"]["8s"]["min_fde"] for r in rr]) if rr else "-"
-            ade = _mean_std([r["metrics"]["8s"]["min_ade"] for r in rr]) if rr else "-"
+            fde = mean_std([r["metrics"]["8s"]["min_fde"] for r in rr]) if rr else "-"
+            ade = mean_std([r["metrics"]["8s"]["min_ade"] for r in rr]) if rr else "-"
             t = f"{np.mean([r['train_s'] for r in rr]):.0f}" if rr else "-"
             name = f"{radius:g} m" if label == "radius" else st
             rows.append(f"| {name} | {ecells} | {ade} | {fde} | {t} |")
@@ -439,9 +420,7 @@ def markdown(data: dict[str, Any]) -> str:
           [(r, "OFF") for r in RADII], "radius")  # fmt: skip
     sweep("Strategy sweep (full, radius 10 m): mean edges per held-out scene and errors",
           [(10.0, s) for s in STRATEGIES], "strategy")  # fmt: skip
-    setup = data.get("setup", {})
-    if setup:
-        lines.append("Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items()))
+    lines += setup_lines(data)
     return "\n".join(lines)
 
 

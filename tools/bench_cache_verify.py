@@ -18,32 +18,25 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from scenegraph.cache import build_cache, open_cache
-from scenegraph.cache_schema import batch_to_graph
-from scenegraph.config import GraphConfig
-from scenegraph.verify import verify_caches
+from _timing import best_of
+from scenegraph import (
+    GraphConfig,
+    batch_to_graph,
+    build_cache,
+    open_cache,
+    open_shard_file,
+    verify_caches,
+)
 from womd_io import crc32c_file, decode_scenario, encode_scenario, iter_records, write_records
 
 
 def _data_root() -> Path:
     env = os.environ.get("SPARSCENE_DATA")
     return Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def _best(fn: Callable[[], Any], repeat: int = 3) -> tuple[float, float]:
-    """Best wall and best CPU seconds of ``fn()`` over ``repeat`` runs."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    return min(wall), min(cpu)
 
 
 def _make_sources(src: Path, shards: int, scenes: int) -> None:
@@ -75,20 +68,24 @@ def run(shards: int, scenes: int, work: Path) -> dict[str, Any]:
         "open_verify": lambda: open_cache(cache, verify=True),
         "scenegraph_verify": lambda: verify_caches(cache),
     }.items():
-        wall, cpu = _best(fn)
+        wall, cpu = best_of(fn)
         out[name] = {"wall_s": wall, "cpu_s": cpu, "wall_s_per_gb": wall / gb,
                      "cpu_s_per_gb": cpu / gb}  # fmt: skip
     opened = open_cache(cache)
     n = len(opened)
-    wall, cpu = _best(lambda: [opened[i] for i in range(n)])
+    wall, cpu = best_of(lambda: [opened[i] for i in range(n)])
     out["read_checked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}
+
+    # the same decode as opened[i] without the per-scene checks, through the documented layout
+    # (docs/formats.md: trailing shapes in the schema metadata)
+    readers = [open_shard_file(f) for f in files]
+    shapes = json.loads(readers[0].schema.metadata[b"shapes"])
 
     def unchecked() -> None:
         for i in range(n):
-            shard = i // scenes
-            batch_to_graph(opened._reader(shard).get_batch(i % scenes), opened._shapes)
+            batch_to_graph(readers[i // scenes].get_batch(i % scenes), shapes)
 
-    wall, cpu = _best(unchecked)
+    wall, cpu = best_of(unchecked)
     out["read_unchecked_per_scene_ms"] = {"wall": 1e3 * wall / n, "cpu": 1e3 * cpu / n}
     return out
 

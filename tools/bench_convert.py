@@ -36,9 +36,8 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
-from womd_io import atomic_write_text, convert, decode_scenario, iter_records, write_records
-
-# the stages of a conversion, timed one by one (internals on purpose: this tool measures them)
+from _timing import cpu_model, timed_runs
+from womd_io import convert, decode_scenario, iter_records, write_records
 from womd_io.codec import decode_scenario_columns, decode_scenario_generic
 from womd_io.proto import scenario_pb2
 from womd_io.tables import scenarios_to_tables
@@ -48,45 +47,23 @@ SAMPLE = "womd/motion_data_one_scenario.tfrecord"
 HEADING = "## womd_io conversion"
 
 
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def timed(fn, repeat: int) -> tuple[list[float], list[float]]:
-    """(wall seconds, CPU seconds) of ``repeat`` calls."""
-    walls, cpus = [], []
-    for _ in range(repeat):
-        w, c = time.perf_counter(), time.process_time()
-        fn()
-        walls.append(time.perf_counter() - w)
-        cpus.append(time.process_time() - c)
-    return walls, cpus
-
-
 def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
     """Median CPU milliseconds per scene of each stage, on ``payloads``."""
     n = len(payloads)
     out: dict[str, float] = {}
-    _, c = timed(lambda: [decode_scenario_columns(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [decode_scenario_columns(p) for p in payloads], repeat)
     out["decode (fast path, columns)"] = statistics.median(c) / n * 1e3
-    _, c = timed(lambda: [decode_scenario(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [decode_scenario(p) for p in payloads], repeat)
     out["decode_scenario (fast path, objects)"] = statistics.median(c) / n * 1e3
-    _, c = timed(lambda: [scenario_pb2.Scenario.FromString(p) for p in payloads], repeat)
+    _, c = timed_runs(lambda: [scenario_pb2.Scenario.FromString(p) for p in payloads], repeat)
     out["upb parse only (floor)"] = statistics.median(c) / n * 1e3
     few = payloads[: max(1, min(n, 10))]
-    _, c = timed(lambda: [decode_scenario_generic(p) for p in few], 1)
+    _, c = timed_runs(lambda: [decode_scenario_generic(p) for p in few], 1)
     out["decode_scenario_generic (upb, field by field)"] = c[0] / len(few) * 1e3
     parts = [decode_scenario_columns(p) for p in payloads]
     scns = [s for s, _ in parts]
     cols = [m for _, m in parts]
-    _, c = timed(lambda: scenarios_to_tables(scns, None, cols), repeat)
+    _, c = timed_runs(lambda: scenarios_to_tables(scns, None, cols), repeat)
     out["build Arrow tables"] = statistics.median(c) / n * 1e3
     tables = scenarios_to_tables(scns, None, cols)
     with tempfile.TemporaryDirectory() as d:
@@ -102,7 +79,7 @@ def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
                     write_statistics=["scenario_id"],
                 )
 
-        _, c = timed(write, repeat)
+        _, c = timed_runs(write, repeat)
     out["write Parquet (zstd 1)"] = statistics.median(c) / n * 1e3
     return out
 
@@ -355,8 +332,7 @@ def main() -> None:
             lines.append(row)
         lines += [
             "",
-            "The fast decoder (`womd_io.decode_scenario`, `womd_io.wire_decode`) walks the wire "
-            "format itself: the "
+            "The fast decoder (`womd_io.codec.decode_scenario`) walks the wire format itself: the "
             "~7,500 `ObjectState` records of a scene are located in lockstep over all tracks (one "
             "numpy step per time step), the ~20,000 `MapPoint` records by a vectorized run scan "
             "(consecutive records of equal size are checked in one numpy step), and both are "
@@ -364,7 +340,7 @@ def main() -> None:
             "layout WOMD writes); the other fields of all map features (lane scalars, entry / "
             "exit lanes, neighbours, boundary segments, line types, stop-sign lanes) are found "
             "with per-byte field-size tables and `start + size` chains over all features at "
-            "once (`womd_io.wire_map`, `womd_io.wire`), signal lane states are decoded vectorized too. No upb call "
+            "once (`womd_io.wire`), signal lane states are decoded vectorized too. No upb call "
             "and no Python object per feature. Any layout it does not expect sends the record "
             "to upb + the field-by-field path (`decode_scenario_generic`), and the tests check "
             "the two against each other. The Parquet size of the real sample is small because "
@@ -385,7 +361,9 @@ def main() -> None:
             new = old[:a] + text + (old[z + 1 :] if z >= 0 else "")
         else:
             new = old.rstrip("\n") + "\n\n" + text
-        atomic_write_text(doc, new)
+        tmp = doc.with_suffix(".md.tmp")
+        tmp.write_text(new)
+        os.replace(tmp, doc)
         print(f"updated {doc}")
 
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -45,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from womd_io import atomic_write_text
+from _study import mean_std, save_json, setup_lines
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -61,8 +60,7 @@ _DATA: dict[str, Any] = {}
 
 def build_split(args: argparse.Namespace) -> dict[str, Any]:
     """Scenarios, graphs and the group of every scene, training and held-out."""
-    from scenegraph.build import build_scene_graph
-    from scenegraph.config import GraphConfig
+    from scenegraph import GraphConfig, build_scene_graph
     from womd_io import ProbeConfig, SynthConfig, generate_probe, generate_scenario
 
     gcfg = GraphConfig.preset("paper")
@@ -95,7 +93,7 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
 
 def _without(graphs: list[Any], relation: str) -> list[Any]:
     """The graphs with no edge of ``relation`` (its stage then passes its input on)."""
-    from scenegraph.graph import Relation
+    from scenegraph import Relation
 
     out = []
     for g in graphs:
@@ -111,7 +109,7 @@ def _without(graphs: list[Any], relation: str) -> list[Any]:
 
 
 def _subset(preds: Any, keep: set[str]) -> Any:
-    from sparmodel.predictions import Predictions
+    from sparmodel import Predictions
 
     idx = [k for k, s in enumerate(preds.scenario_id) if s in keep]
     return Predictions(
@@ -125,7 +123,7 @@ def _subset(preds: Any, keep: set[str]) -> Any:
 
 def score(preds: Any, part: dict[str, Any]) -> dict[str, Any]:
     """minADE / minFDE / miss rate at 8 s per group and overall (type-averaged, WOMD)."""
-    from sparmodel.evaluate import evaluate_predictions
+    from sparmodel import evaluate_predictions
 
     out: dict[str, Any] = {}
     scns, groups = part["scenarios"], part["groups"]
@@ -186,8 +184,7 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
     """Per probe family: mean share of the gradient norm of the probe agent's mean endpoint
     w.r.t. the agent inputs (history, size) on the key agent, the probe agent and the rest
     (one scene at a time; an occluded key agent reaches the probe agent through TiL only)."""
-    from sparmodel.batch import GraphBatch
-    from sparmodel.blocking import Blocking
+    from sparmodel import Blocking, GraphBatch
 
     model.blocking = Blocking.preset("none")
     out: dict[str, dict[str, float]] = {}
@@ -221,8 +218,7 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
 
 def oracle_and_cv(part: dict[str, Any]) -> dict[str, Any]:
     """Constant velocity per group, and each probe family's oracle (one mode)."""
-    from sparmodel.demo import constant_velocity_predictions
-    from sparmodel.predictions import STEPS_10HZ, Predictions
+    from sparmodel import STEPS_10HZ, Predictions, constant_velocity_predictions
     from womd_io import ProbeConfig, probe_oracle
 
     cv = score(constant_velocity_predictions(part["scenarios"]), part)
@@ -248,7 +244,7 @@ def run_key(run: str, seed: int) -> str:
 
 
 def _model_config(run: str, preset: str) -> Any:
-    from sparmodel.config import ModelConfig
+    from sparmodel import ModelConfig
 
     variant, _, param = run.partition(":")
     return ModelConfig.preset(preset, variant=variant, trajectory_param=param or "positions")
@@ -257,7 +253,7 @@ def _model_config(run: str, preset: str) -> Any:
 def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, preset: str) -> dict:
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
-    from sparmodel.demo import BudgetConfig, predict_all, train_for_budget
+    from sparmodel import BudgetConfig, predict_all, train_for_budget
 
     torch.set_num_threads(1)
     tr, he = _DATA["train"], _DATA["heldout"]
@@ -293,18 +289,6 @@ def _load(path: Path) -> dict[str, Any]:
     if path.exists():
         return json.loads(path.read_text())
     return {"runs": {}, "reference": None, "setup": {}}
-
-
-def _save(path: Path, data: dict[str, Any]) -> None:
-    atomic_write_text(
-        path, json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
-    )
-
-
-def _json_default(v: Any) -> Any:
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"not JSON serialisable: {type(v)}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -349,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data + graphs: {time.perf_counter() - t0:.0f} s", flush=True)
     if data.get("reference") is None:
         data["reference"] = oracle_and_cv(_DATA["heldout"])
-        _save(args.out, data)
+        save_json(args.out, data)
     # the three variants first (seed by seed), the decoder option last
     variants = [r for r in args.runs if ":" not in r]
     options = [r for r in args.runs if ":" in r]
@@ -366,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
             r, s = futs[fut]
             rec = fut.result()
             data["runs"][run_key(r, s)] = rec
-            _save(args.out, data)
+            save_json(args.out, data)
             m = rec["metrics"]
             groups = " ".join(f"{g} {v['min_fde']:.3f}" for g, v in m.items())
             print(f"[{k + 1}/{len(todo)}] {run_key(r, s)}: minFDE@8s {groups} "
@@ -375,22 +359,13 @@ def main(argv: list[str] | None = None) -> int:
     data.setdefault("wall_s", {})[time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())] = (
         time.perf_counter() - t0
     )
-    _save(args.out, data)
+    save_json(args.out, data)
     if args.markdown:
         print(markdown(data))
     return 0
 
 
 # --------------------------------------------------------------------------- tables
-
-
-def _ms(values: list[float]) -> str:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
-    if v.size == 0:
-        return "-"
-    if v.size == 1:
-        return f"{v[0]:.3f}"
-    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
 
 
 def markdown(data: dict[str, Any]) -> str:
@@ -418,7 +393,7 @@ def markdown(data: dict[str, Any]) -> str:
             sel = [x for x in runs if x["run"] == r]
             if sel:
                 seeds = ",".join(str(x["seed"]) for x in sorted(sel, key=lambda x: x["seed"]))
-                cells = [_ms([x["metrics"][c][metric] for x in sel]) for c in cols]
+                cells = [mean_std([x["metrics"][c][metric] for x in sel]) for c in cols]
                 lines.append(f"| {r} | {seeds} | " + " | ".join(cells) + " |")
         lines.append("")
     if ref:
@@ -432,11 +407,11 @@ def markdown(data: dict[str, Any]) -> str:
         if not sel:
             continue
         lines.append(f"| {r} | nothing | " + " | ".join(
-            _ms([x["metrics"][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
+            mean_std([x["metrics"][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
         for name in ("no_A2A", "no_TiL"):
             if name in sel[0]["ablate"]:
                 lines.append(f"| {r} | {name[3:]} | " + " | ".join(
-                    _ms([x["ablate"][name][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
+                    mean_std([x["ablate"][name][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
     lines.append("")
     lines += ["### Gradient attribution of the probe agent's endpoint (share of the gradient norm "
               "on the key agent / own inputs; mean over seeds)", "",
@@ -459,11 +434,11 @@ def markdown(data: dict[str, Any]) -> str:
         if sel:
 
             def both(key: str, sel: list[dict[str, Any]] = sel) -> str:
-                return " / ".join(_ms([x["smoothness"][g][key] for x in sel
+                return " / ".join(mean_std([x["smoothness"][g][key] for x in sel
                                        if g in x["smoothness"]]) for g in ("normal", "probes"))  # fmt: skip
 
             lines.append(
-                f"| {r} | {_ms([x['metrics']['overall']['min_fde'] for x in sel])} | "
+                f"| {r} | {mean_std([x['metrics']['overall']['min_fde'] for x in sel])} | "
                 f"{both('jerk_pred')} | {both('jerk_gt')} | {both('endpoint_spread')} | "
                 f"{np.mean([x['train_s'] for x in sel]):.0f} |"
             )
@@ -480,9 +455,7 @@ def markdown(data: dict[str, Any]) -> str:
                                       for c in (*fams, "overall")) if m else "-")  # fmt: skip
             lines.append(f"| {s} | " + " | ".join(row) + " |")
         lines.append("")
-    setup = data.get("setup", {})
-    if setup:
-        lines.append("Setup: " + ", ".join(f"{k} {v}" for k, v in setup.items()))
+    lines += setup_lines(data)
     return "\n".join(lines)
 
 

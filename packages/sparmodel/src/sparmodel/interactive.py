@@ -15,14 +15,14 @@ comparable across scenes, which mAP needs). See ``docs/metrics.md`` for why not 
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
-from sparmodel.predictions import STEPS_2HZ, Predictions
+from sparmodel.predictions import STEPS_2HZ, PredictionArrays, Predictions
 
 if TYPE_CHECKING:
     from womd_io.scenario import Scenario
@@ -37,53 +37,18 @@ class InteractionError(ValueError):
 
 
 @dataclass(frozen=True)
-class JointPredictions:
+class JointPredictions(PredictionArrays):
     """Joint predictions of ``G`` agent pairs.
 
     ``scenario_id`` ``[G]``, ``object_id`` ``[G, 2]`` int64, ``trajectories`` ``[G, M, 2, T, 2]``
     float64 global (mode, agent, step, xy), ``scores`` ``[G, M]`` float32, ``steps`` ``[T]``.
     """
 
-    scenario_id: tuple[str, ...]
-    object_id: npt.NDArray[np.int64]
-    trajectories: F64
-    scores: npt.NDArray[np.float32]
-    steps: npt.NDArray[np.int16]
-
-    def __post_init__(self) -> None:
-        traj = np.asarray(self.trajectories, dtype=np.float64)
-        if traj.ndim != 5 or traj.shape[2] != NUM_AGENTS or traj.shape[4] != 2:
-            raise ValueError(f"joint trajectories must be [G, M, 2, T, 2], got {traj.shape}")
-        g, m, _, t, _ = traj.shape
-        oid = np.asarray(self.object_id, dtype=np.int64)
-        sid = tuple(str(s) for s in self.scenario_id)
-        scores = np.asarray(self.scores, dtype=np.float32)
-        steps = np.asarray(self.steps, dtype=np.int16)
-        if len(sid) != g or oid.shape != (g, NUM_AGENTS):
-            raise ValueError(f"scenario_id must have {g} entries and object_id shape [{g}, 2]")
-        if scores.shape != (g, m):
-            raise ValueError(f"scores must have shape [{g}, {m}], got {scores.shape}")
-        if steps.shape != (t,):
-            raise ValueError(f"steps must have {t} entries, got {steps.shape}")
-        bad = np.nonzero(~np.isfinite(traj).reshape(g, -1).all(1))[0]
-        if bad.size:
-            i = int(bad[0])
-            raise ValueError(
-                f"scenario {sid[i]} objects {oid[i].tolist()}: joint trajectories contain "
-                "non-finite values"
-            )
-        for name, val in (("trajectories", traj), ("object_id", oid), ("scores", scores)):
-            object.__setattr__(self, name, val)
-        object.__setattr__(self, "scenario_id", sid)
-        object.__setattr__(self, "steps", steps)
+    AGENTS: ClassVar[int | None] = NUM_AGENTS
 
     @property
     def num_groups(self) -> int:
         return int(self.trajectories.shape[0])
-
-    @property
-    def num_modes(self) -> int:
-        return int(self.trajectories.shape[1])
 
     def to_2hz(self) -> JointPredictions:
         """The 16 challenge steps (15, 20, ..., 90)."""
@@ -179,18 +144,6 @@ def joint_from_predictions(
         trajectories=traj,
         scores=score,
         steps=preds.steps,
-    )
-
-
-def concat_joint(parts: Sequence[JointPredictions]) -> JointPredictions:
-    if not parts:
-        raise ValueError("nothing to concatenate")
-    return JointPredictions(
-        scenario_id=tuple(s for p in parts for s in p.scenario_id),
-        object_id=np.concatenate([p.object_id for p in parts]),
-        trajectories=np.concatenate([p.trajectories for p in parts]),
-        scores=np.concatenate([p.scores for p in parts]),
-        steps=parts[0].steps,
     )
 
 

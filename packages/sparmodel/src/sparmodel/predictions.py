@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -52,13 +52,10 @@ PREDICTION_SCHEMA = pa.schema(
 
 
 @dataclass(frozen=True)
-class Predictions:
-    """Multi-modal predictions of ``K`` objects.
-
-    ``scenario_id`` ``[K]`` (tuple of str), ``object_id`` ``[K]`` int64, ``trajectories``
-    ``[K, M, T, 2]`` float64 global, ``scores`` ``[K, M]`` float32, ``steps`` ``[T]`` int16 scenario
-    time steps of the trajectory points (``STEPS_10HZ`` or ``STEPS_2HZ``).
-    """
+class PredictionArrays:
+    """The arrays of marginal (:class:`Predictions`) and joint
+    (:class:`~sparmodel.interactive.JointPredictions`) predictions, checked and stored with
+    their dtypes by :func:`set_checked_fields`; ``AGENTS`` agents per row (None: one object)."""
 
     scenario_id: tuple[str, ...]
     object_id: npt.NDArray[np.int64]
@@ -66,41 +63,44 @@ class Predictions:
     scores: npt.NDArray[np.float32]
     steps: npt.NDArray[np.int16]
 
-    def __post_init__(self) -> None:
-        traj = np.asarray(self.trajectories, dtype=np.float64)
-        if traj.ndim != 4 or traj.shape[3] != 2:
-            raise ValueError(f"trajectories must be [K, M, T, 2], got {traj.shape}")
-        k, m, t, _ = traj.shape
-        oid = np.asarray(self.object_id, dtype=np.int64)
-        scores = np.asarray(self.scores, dtype=np.float32)
-        steps = np.asarray(self.steps, dtype=np.int16)
-        sid = tuple(str(s) for s in self.scenario_id)
-        if len(sid) != k or oid.shape != (k,):
-            raise ValueError(f"scenario_id and object_id must have {k} entries")
-        if scores.shape != (k, m):
-            raise ValueError(f"scores must have shape [{k}, {m}], got {scores.shape}")
-        if steps.shape != (t,) or (t > 1 and np.any(np.diff(steps) <= 0)):
-            raise ValueError(f"steps must be [{t}] strictly increasing, got {steps.tolist()}")
-        bad = np.nonzero(~np.isfinite(traj).reshape(k, -1).all(axis=1))[0]
-        if bad.size:
-            i = int(bad[0])
-            raise ValueError(
-                f"scenario {sid[i]} object {int(oid[i])}: non-finite trajectory values "
-                f"({bad.size} objects in all)"
-            )
-        object.__setattr__(self, "trajectories", traj)
-        object.__setattr__(self, "object_id", oid)
-        object.__setattr__(self, "scores", scores)
-        object.__setattr__(self, "steps", steps)
-        object.__setattr__(self, "scenario_id", sid)
+    AGENTS: ClassVar[int | None] = None
 
-    @property
-    def num_objects(self) -> int:
-        return int(self.trajectories.shape[0])
+    def __post_init__(self) -> None:
+        set_checked_fields(self, agents=self.AGENTS)
 
     @property
     def num_modes(self) -> int:
         return int(self.trajectories.shape[1])
+
+    @classmethod
+    def concat(cls, parts: Sequence[Self]) -> Self:
+        """The rows of ``parts`` in order; they must share steps and the number of modes."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        steps, modes = parts[0].steps, parts[0].num_modes
+        if any(not np.array_equal(p.steps, steps) or p.num_modes != modes for p in parts):
+            raise ValueError("predictions to concatenate differ in steps or number of modes")
+        return cls(
+            scenario_id=tuple(s for p in parts for s in p.scenario_id),
+            object_id=np.concatenate([p.object_id for p in parts]),
+            trajectories=np.concatenate([p.trajectories for p in parts]),
+            scores=np.concatenate([p.scores for p in parts]),
+            steps=steps,
+        )
+
+
+@dataclass(frozen=True)
+class Predictions(PredictionArrays):
+    """Multi-modal predictions of ``K`` objects.
+
+    ``scenario_id`` ``[K]`` (tuple of str), ``object_id`` ``[K]`` int64, ``trajectories``
+    ``[K, M, T, 2]`` float64 global, ``scores`` ``[K, M]`` float32, ``steps`` ``[T]`` int16 scenario
+    time steps of the trajectory points (``STEPS_10HZ`` or ``STEPS_2HZ``).
+    """
+
+    @property
+    def num_objects(self) -> int:
+        return int(self.trajectories.shape[0])
 
     def keys(self) -> list[tuple[str, int]]:
         """``(scenario_id, object_id)`` of every object."""
@@ -137,22 +137,46 @@ class Predictions:
             self.scenario_id, self.object_id, self.trajectories[:, :, pos], self.scores, STEPS_2HZ
         )
 
-    @staticmethod
-    def concat(parts: Sequence[Predictions]) -> Predictions:
-        if not parts:
-            raise ValueError("nothing to concatenate")
-        steps = parts[0].steps
-        modes = parts[0].num_modes
-        for p in parts:
-            if not np.array_equal(p.steps, steps) or p.num_modes != modes:
-                raise ValueError("predictions to concatenate differ in steps or number of modes")
-        return Predictions(
-            scenario_id=tuple(s for p in parts for s in p.scenario_id),
-            object_id=np.concatenate([p.object_id for p in parts]),
-            trajectories=np.concatenate([p.trajectories for p in parts]),
-            scores=np.concatenate([p.scores for p in parts]),
-            steps=steps,
+
+def set_checked_fields(pred: PredictionArrays, agents: int | None) -> None:
+    """Check the fields of a (frozen) :class:`Predictions` (``agents=None``) or
+    :class:`~sparmodel.interactive.JointPredictions` (``agents`` per group) and store them with
+    their dtypes; ValueError naming the first bad field, or the first object with a non-finite
+    trajectory value.
+
+    Layouts: ``trajectories`` ``[K, M, T, 2]`` or ``[G, M, A, T, 2]``, ``object_id`` ``[K]`` or
+    ``[G, A]``, ``scenario_id`` ``[K | G]``, ``scores`` ``[K | G, M]``, ``steps`` ``[T]``
+    strictly increasing.
+    """
+    per_object = () if agents is None else (agents,)
+    traj = np.asarray(pred.trajectories, dtype=np.float64)
+    if traj.ndim != 4 + len(per_object) or traj.shape[2:-2] != per_object or traj.shape[-1] != 2:
+        layout = "K, M, T, 2" if agents is None else f"G, M, {agents}, T, 2"
+        raise ValueError(f"trajectories must be [{layout}], got {traj.shape}")
+    k, m, t = traj.shape[0], traj.shape[1], traj.shape[-2]
+    sid = tuple(str(s) for s in pred.scenario_id)
+    oid = np.asarray(pred.object_id, dtype=np.int64)
+    scores = np.asarray(pred.scores, dtype=np.float32)
+    steps = np.asarray(pred.steps, dtype=np.int16)
+    if len(sid) != k or oid.shape != (k, *per_object):
+        raise ValueError(
+            f"scenario_id must have {k} entries and object_id shape {[k, *per_object]}"
         )
+    if scores.shape != (k, m):
+        raise ValueError(f"scores must have shape [{k}, {m}], got {scores.shape}")
+    if steps.shape != (t,) or (t > 1 and np.any(np.diff(steps) <= 0)):
+        raise ValueError(f"steps must be [{t}] strictly increasing, got {steps.tolist()}")
+    bad = np.nonzero(~np.isfinite(traj).reshape(k, -1).all(axis=1))[0]
+    if bad.size:
+        i = int(bad[0])
+        who = f"object {int(oid[i])}" if agents is None else f"objects {oid[i].tolist()}"
+        raise ValueError(
+            f"scenario {sid[i]} {who}: non-finite trajectory values ({bad.size} "
+            f"{'objects' if agents is None else 'groups'} in all)"
+        )
+    fields = {"scenario_id": sid, "object_id": oid, "trajectories": traj, "scores": scores}
+    for name, value in (fields | {"steps": steps}).items():
+        object.__setattr__(pred, name, value)
 
 
 def agent_to_global(trajectories: npt.ArrayLike, pose: npt.ArrayLike) -> F64:
