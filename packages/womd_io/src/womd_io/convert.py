@@ -44,7 +44,7 @@ import pyarrow.parquet as pq
 
 from womd_io.atomic import atomic_path
 from womd_io.codec import DecodeError, NotAScenarioError, decode_scenario_columns
-from womd_io.engine import Engine, EngineKind, import_ray
+from womd_io.engine import Engine, EngineKind, engine_for
 from womd_io.engine import run as run_jobs
 from womd_io.errors import InputError, OutputError, describe_os_error
 from womd_io.integrity import Crc32c, crc32c_file, file_record, remove_dead_temps
@@ -68,7 +68,6 @@ from womd_io.storage import (
     name_of,
     put_file,
     remove,
-    shares_memory,
     version_of,
 )
 from womd_io.tables import SCHEMAS, TABLE_NAMES, TableBuilder
@@ -450,13 +449,7 @@ def _engine_for(
     kind: EngineKind | str, workers: int, ray_address: str | None, where: Sequence[Location]
 ) -> Engine:
     """The engine to run on; ``memory://`` exists in this process only, so it runs here."""
-    engine = Engine(EngineKind(kind), workers, ray_address)
-    if engine.kind is EngineKind.RAY:
-        import_ray()  # a missing extra is reported before any work
-    memory = [w for w in where if shares_memory(w)]
-    if memory and engine.kind is EngineKind.RAY:
-        raise InputError(f"{memory[0]}: memory:// exists in this process only; Ray cannot see it")
-    return Engine(workers=1) if memory else engine
+    return engine_for(kind, workers, ray_address, where)
 
 
 def convert(

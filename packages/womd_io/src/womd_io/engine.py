@@ -16,7 +16,7 @@ Engines (:class:`EngineKind`):
   cluster at ``ray_address`` (``auto``, ``ray://host:10001``, ...), or starts a local Ray with
   ``workers`` CPUs when there is none and shuts it down at the end. Needs ``womd-io[ray]``.
 
-Used by ``womd-io convert``; written so that ``scenegraph build`` can use it too.
+Used by ``womd-io convert`` and ``scenegraph build``.
 """
 
 from __future__ import annotations
@@ -30,9 +30,10 @@ from enum import StrEnum
 from typing import Any, Generic, TypeVar
 
 from womd_io.errors import ExitCode, InputError, UserError
+from womd_io.storage import Location, shares_memory
 from womd_io.workers import exit_with_parent
 
-__all__ = ["EngineKind", "Engine", "EngineError", "run", "import_ray"]
+__all__ = ["EngineKind", "Engine", "EngineError", "engine_for", "run", "import_ray"]
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -63,6 +64,25 @@ class Engine:
             raise ValueError(f"max_retries must be at least 0, got {self.max_retries}")
         if self.ray_address is not None and self.kind is not EngineKind.RAY:
             raise ValueError("ray_address needs engine kind 'ray'")
+
+
+def engine_for(
+    kind: EngineKind | str,
+    workers: int,
+    ray_address: str | None,
+    where: Sequence[Location],
+    max_retries: int = 3,
+) -> Engine:
+    """The engine for a command whose inputs and outputs are ``where``: a missing Ray extra
+    is reported before any work, and ``memory://`` (it exists in this process only) runs in
+    this process, or is refused with Ray."""
+    engine = Engine(EngineKind(kind), workers, ray_address, max_retries)
+    if engine.kind is EngineKind.RAY:
+        import_ray()
+    memory = [w for w in where if shares_memory(w)]
+    if memory and engine.kind is EngineKind.RAY:
+        raise InputError(f"{memory[0]}: memory:// exists in this process only; Ray cannot see it")
+    return Engine(workers=1) if memory else engine
 
 
 class EngineError(UserError):

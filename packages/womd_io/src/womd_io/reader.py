@@ -23,7 +23,14 @@ import pyarrow.parquet as pq
 from womd_io.codec import DecodeError, decode_scenario
 from womd_io.errors import InputError, IntegrityError
 from womd_io.scenario import Scenario
-from womd_io.shards import SIDECAR_DIR, Check, has_sidecar_layout, shard_names, shard_problem
+from womd_io.shards import (
+    MANIFEST_NAME,
+    SIDECAR_DIR,
+    Check,
+    has_sidecar_layout,
+    shard_names,
+    shard_problem,
+)
 from womd_io.storage import (
     Location,
     is_dir,
@@ -34,6 +41,7 @@ from womd_io.storage import (
     name_of,
     open_random,
     parent_of,
+    protocol,
 )
 from womd_io.tables import SCHEMAS, TABLE_NAMES, scenarios_from_tables
 from womd_io.tfrecord import RecordError, iter_records
@@ -65,6 +73,8 @@ class DatasetShard:
 
 
 def _root_and_names(p: Location) -> tuple[Location, list[str] | None]:
+    if _is_http_dataset(p):
+        return p, None
     if is_file(p):
         if name_of(parent_of(p)) not in TABLE_NAMES or not name_of(p).endswith(".parquet"):
             raise InputError(
@@ -76,6 +86,14 @@ def _root_and_names(p: Location) -> tuple[Location, list[str] | None]:
             raise InputError(f"{p}: not a womd_io Parquet dataset (no scenarios/ folder)")
         return p, None
     raise FileNotFoundError(2, "no such file or folder", str(p))
+
+
+def _is_http_dataset(p: Location) -> bool:
+    """An HTTP URL has no folders to test (``womd_io.storage.is_dir``): a dataset root is
+    recognised by its ``manifest.json`` (one HEAD request)."""
+    if not is_remote(p) or protocol(str(p)) not in ("http", "https"):
+        return False
+    return not name_of(p).endswith(".parquet") and is_file(join(p, MANIFEST_NAME))
 
 
 def usable_shards(

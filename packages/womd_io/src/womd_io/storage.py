@@ -42,6 +42,7 @@ __all__ = [
     "remove",
     "size_of",
     "version_of",
+    "exists",
     "is_dir",
     "is_file",
     "list_names",
@@ -146,8 +147,34 @@ def _remote(url: str, write: bool, op: Callable[[Any, str], _T]) -> _T:
         raise FileNotFoundError(2, "not found (or not reachable)", url) from None
     except Exception as exc:  # network, credentials, the service: all name the URL
         what = "cannot write" if write else "cannot read"
-        line = f"{url}: {what}: {_one_line(exc)} (check the URL, the network and credentials)"
+        line = f"{url}: {what}: {_one_line(exc)} ({_what_to_do(url, exc)})"
         raise (OutputError(line) if write else InputError(line)) from None
+
+
+#: exception class names of missing or refused credentials (botocore, google-auth)
+_AUTH_ERRORS = {
+    "NoCredentialsError",
+    "PartialCredentialsError",
+    "CredentialRetrievalError",
+    "DefaultCredentialsError",
+    "RefreshError",
+}
+_AUTH_HINTS = {
+    "s3": "set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY, or AWS_PROFILE, for this bucket",
+    "gs": "run `gcloud auth application-default login` or set GOOGLE_APPLICATION_CREDENTIALS "
+    "(the WOMD bucket also needs the dataset license accepted by that account)",
+}
+
+
+def _what_to_do(url: str, exc: BaseException) -> str:
+    """The hint of a failed remote operation: credentials when they were missing or refused."""
+    text = str(exc)
+    auth = type(exc).__name__ in _AUTH_ERRORS or isinstance(exc, PermissionError)
+    if auth or any(k in text for k in ("AccessDenied", "Forbidden", "403")):
+        proto = {"s3a": "s3", "gcs": "gs"}.get(protocol(url), protocol(url))
+        how = _AUTH_HINTS.get(proto, "check the credentials for this URL")
+        return f"credentials missing or refused: {how}"
+    return "check the URL, the network and credentials"
 
 
 def read_bytes(loc: Location) -> bytes:
@@ -212,6 +239,13 @@ def version_of(loc: Location) -> dict[str, Any]:
 
 def _is_http(url: str) -> bool:
     return protocol(url) in ("http", "https")
+
+
+def exists(loc: Location) -> bool:
+    """Whether ``loc`` is a file or a folder."""
+    if isinstance(loc, Path):
+        return loc.exists()
+    return is_file(loc) or is_dir(loc)
 
 
 def is_dir(loc: Location) -> bool:
