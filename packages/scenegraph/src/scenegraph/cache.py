@@ -34,8 +34,19 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.ipc as ipc
-from womd_io.errors import ExitCode
+from womd_io.errors import ExitCode, UserError
 from womd_io.integrity import IntegrityError, check_file, read_json
+from womd_io.storage import (
+    Location,
+    exists,
+    is_dir,
+    is_file,
+    join,
+    list_names,
+    location,
+    name_of,
+    open_random,
+)
 
 from scenegraph.cache_build import (
     OnError,
@@ -73,7 +84,7 @@ class GraphCache(Sequence[SceneGraph]):
 
     def __init__(
         self,
-        path: Path,
+        path: Location,
         manifest: dict[str, Any],
         sidecars: list[dict[str, Any]],
         skipped: Sequence[tuple[str, str]] = (),
@@ -82,7 +93,7 @@ class GraphCache(Sequence[SceneGraph]):
         self.manifest = manifest
         self.config = GraphConfig.from_dict(manifest["config"])
         self.skipped: tuple[tuple[str, str], ...] = tuple(skipped)
-        self._files = [path / s["file"]["file"] for s in sidecars]
+        self._files = [join(path, s["file"]["file"]) for s in sidecars]
         counts = np.array([s["num_scenes"] for s in sidecars], dtype=np.int64)
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._ids: tuple[str, ...] = tuple(i for s in sidecars for i in s["scenario_ids"])
@@ -155,45 +166,48 @@ class GraphCache(Sequence[SceneGraph]):
             yield self[i]
 
 
-def open_shard_file(path: Path) -> ipc.RecordBatchFileReader:
-    """Memory-map an Arrow IPC shard; :class:`CacheError` naming it if the footer is broken."""
+def open_shard_file(path: Location) -> ipc.RecordBatchFileReader:
+    """Memory-map an Arrow IPC shard (a remote one: read through a seekable fsspec file);
+    :class:`CacheError` naming it if the footer is broken."""
     try:
+        if not isinstance(path, Path):
+            return ipc.open_file(pa.PythonFile(open_random(path), mode="r"))
         return ipc.open_file(pa.memory_map(str(path), "r"))
     except (pa.ArrowException, OSError) as exc:
         raise CacheError(f"{path}: not a readable Arrow IPC file ({exc}) (corrupt)") from None
 
 
-def _resolve_cache_dir(path: Path, config: GraphConfig | None) -> Path:
-    if (path / MANIFEST).exists():
+def _resolve_cache_dir(path: Location, config: GraphConfig | None) -> Location:
+    if is_file(join(path, MANIFEST)):
         return path
-    if not path.is_dir():
+    if not is_dir(path):
         raise CacheError(f"{path}: no graph cache here (no {MANIFEST})", ExitCode.INPUT)
     if config is not None:
-        sub = cache_dir_for(path, config)
-        if (sub / MANIFEST).exists():
+        sub = join(path, config.config_hash()[:16])  # cache_dir_for
+        if is_file(join(sub, MANIFEST)):
             return sub
-    subs = sorted(d for d in path.iterdir() if (d / MANIFEST).exists())
+    subs = [join(path, n) for n in sorted(list_names(path)) if is_file(join(path, n, MANIFEST))]
     if config is None and len(subs) == 1:
         return subs[0]
     if not subs:
         raise CacheError(f"{path}: no graph cache here (no {MANIFEST})", ExitCode.INPUT)
-    listing = "; ".join(f"{d.name}: {_describe(d)}" for d in subs)
+    listing = "; ".join(f"{name_of(d)}: {_describe(d)}" for d in subs)
     want = "" if config is None else f" for {config.describe()}"
     raise CacheError(f"{path}: no unique graph cache{want}; found {listing}", ExitCode.INPUT)
 
 
-def _describe(cache: Path) -> str:
+def _describe(cache: Location) -> str:
     try:
-        return GraphConfig.from_dict(read_json(cache / MANIFEST)["config"]).describe()
+        return GraphConfig.from_dict(read_json(join(cache, MANIFEST))["config"]).describe()
     except (IntegrityError, KeyError, TypeError, ValueError):
         return "unreadable manifest"
 
 
-def read_manifest(cache: Path) -> dict[str, Any]:
+def read_manifest(cache: Location) -> dict[str, Any]:
     """The sealed manifest of a cache directory; an older layout gets a one-line rebuild hint."""
-    path = cache / MANIFEST
+    path = join(cache, MANIFEST)
     try:
-        raw = read_json(path) if path.is_file() else None
+        raw = read_json(path) if is_file(path) else None
     except IntegrityError as exc:
         raise CacheError(f"{exc}; rebuild with `scenegraph build`") from None
     if not isinstance(raw, dict) or raw.get("format") != FORMAT_NAME:
@@ -207,18 +221,18 @@ def read_manifest(cache: Path) -> dict[str, Any]:
 
 
 def load_shard(
-    cache: Path, fname: str, manifest: dict[str, Any], k: int, verify: bool
+    cache: Location, fname: str, manifest: dict[str, Any], k: int, verify: bool
 ) -> dict[str, Any]:
     """The sidecar of shard ``k`` once the shard passed the open-time checks (else CacheError)."""
-    side_path = cache / Path(fname).with_suffix(".json")
-    if not side_path.exists():
+    side_path = join(cache, Path(fname).with_suffix(".json").name)
+    if not is_file(side_path):
         raise CacheError(
             f"{cache}: incomplete, shard {fname} (source {manifest['sources'][k]['name']}) "
             "is not built; rerun `scenegraph build` with the same arguments to finish it"
         )
     side = read_sealed(side_path)
     if side.get("config_hash") != manifest["config_hash"]:
-        raise CacheError(f"{side_path}: built with another config than {cache / MANIFEST}")
+        raise CacheError(f"{side_path}: built with another config than {join(cache, MANIFEST)}")
     if side.get("status") != "done":
         raise CacheError(f"{side_path}: shard status {side.get('status')!r}, not done")
     if side["source"]["name"] != manifest["sources"][k]["name"]:
@@ -229,7 +243,7 @@ def load_shard(
     lists += [side["num_edges"][r] for r in RELATIONS]
     if any(len(x) != n for x in lists):
         raise CacheError(f"{side_path}: per-scene lists do not hold {n} entries (corrupt)")
-    arrow = cache / side["file"]["file"]
+    arrow = join(cache, side["file"]["file"])
     try:
         check_file(arrow, side["file"], full=verify)
     except IntegrityError as exc:
@@ -239,15 +253,15 @@ def load_shard(
         raise CacheError(f"{arrow}: {reader.num_record_batches} scenes, its sidecar says {n}")
     config = GraphConfig.from_dict(manifest["config"])
     if not reader.schema.equals(cache_schema(config), check_metadata=True):
-        raise CacheError(f"{arrow}: its schema is not the cache schema of {cache / MANIFEST}")
+        raise CacheError(f"{arrow}: its schema is not the cache schema of {join(cache, MANIFEST)}")
     return side
 
 
 def _check_sources(
-    cache: Path, manifest: dict[str, Any], inp: Path, sidecars: list[dict[str, Any]]
+    cache: Location, manifest: dict[str, Any], inp: Location, sidecars: list[dict[str, Any]]
 ) -> list[str | None]:
     """Why each served shard is stale (``None``: fresh); raise when the source set changed."""
-    if not inp.exists():
+    if not exists(inp):
         raise CacheError(f"source {inp} does not exist", ExitCode.INPUT)
     import warnings
 
@@ -273,6 +287,20 @@ def _check_sources(
     return [same_files(side["source"], root) for side in sidecars]
 
 
+def _resolved(loc: Location) -> Location:
+    return loc.resolve() if isinstance(loc, Path) else loc
+
+
+def _reachable(inp: Location) -> bool:
+    """Whether the recorded sources are there to check against; a remote store that cannot
+    be reached from here (no network, no credentials, no gcsfs) counts as not there."""
+    try:
+        return exists(inp)
+    except (UserError, OSError) as exc:
+        log.debug("sources %s not checked: %s", inp, exc)
+        return False
+
+
 def open_cache(
     path: str | os.PathLike[str],
     config: GraphConfig | None = None,
@@ -292,7 +320,7 @@ def open_cache(
     ``docs/formats.md``). A shard that is not built, corrupt or stale raises, or with
     ``allow_partial`` is left out, logged as a warning and listed in ``GraphCache.skipped``.
     """
-    cache = _resolve_cache_dir(Path(path), config)
+    cache = _resolve_cache_dir(location(path), config)
     manifest = read_manifest(cache)
     built = GraphConfig.from_dict(manifest["config"])
     if config is not None and config.config_hash() != manifest["config_hash"]:
@@ -311,9 +339,9 @@ def open_cache(
             if not allow_partial:
                 raise
             skipped.append((fname, str(exc)))
-    given = Path(source).resolve() if source is not None else None
-    inp = given or Path(manifest.get("source_input", manifest["source_root"]))
-    if verify_sources and (given is not None or inp.exists()):
+    given = _resolved(location(source)) if source is not None else None
+    inp = given or location(manifest.get("source_input", manifest["source_root"]))
+    if verify_sources and (given is not None or _reachable(inp)):
         stale = _check_sources(cache, manifest, inp, sidecars)
         if any(stale) and not allow_partial:
             why = next(w for w in stale if w)

@@ -19,13 +19,31 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import pyarrow as pa
 import pyarrow.ipc as ipc
 from womd_io.atomic import atomic_path
+from womd_io.engine import Engine, EngineKind, engine_for
+from womd_io.engine import run as run_engine
 from womd_io.errors import ExitCode, InputError, OutputError, UserError, describe_os_error
 from womd_io.integrity import IntegrityError, check_file, crc32c_file, remove_dead_temps
+from womd_io.storage import (
+    Location,
+    canonical,
+    glob,
+    has_magic,
+    is_dir,
+    is_file,
+    is_remote,
+    join,
+    list_names,
+    location,
+    make_dirs,
+    name_of,
+    parent_of,
+    read_bytes,
+)
 
 from scenegraph.cache_checks import CacheError, read_sealed, write_sealed
 from scenegraph.cache_schema import (
@@ -34,6 +52,14 @@ from scenegraph.cache_schema import (
     SCHEMA_VERSION,
     cache_schema,
     graph_to_batch,
+)
+from scenegraph.cache_stage import (
+    download,
+    publish_shard,
+    rel_name,
+    remote_fingerprint,
+    stage_dir,
+    stage_sidecar,
 )
 from scenegraph.config import GraphConfig
 from scenegraph.graph import RELATIONS, SceneGraph
@@ -53,10 +79,17 @@ class Source:
     """One input shard: the files it consists of and how to read its scenarios."""
 
     name: str  # path relative to the source root, unique
-    files: tuple[Path, ...]
+    files: tuple[Location, ...]  # local paths or URLs (womd_io.storage)
     kind: str  # "tfrecord" | "parquet"
     # per file: {"bytes", "crc32c"} its womd_io shard sidecar records (Parquet), else None
     recorded: tuple[dict[str, Any] | None, ...] = ()
+    # the files named in error messages when ``files`` are a local copy of remote ones
+    origin: tuple[Location, ...] = ()
+
+    @property
+    def shown(self) -> Location:
+        """The first file as the user named it (the URL of a staged copy)."""
+        return (self.origin or self.files)[0]
 
     def scenes(self, skip_bad_records: bool = False) -> Iterator[tuple[int, Any]]:
         """``(index, Scenario)`` in file order. With ``skip_bad_records`` an undecodable
@@ -69,7 +102,7 @@ class Source:
 
                 yield from enumerate(womd_io.read_scenarios(self.files[0]))
         except OSError as exc:
-            raise InputError(f"{self.files[0]}: cannot read ({describe_os_error(exc)})") from exc
+            raise InputError(f"{self.shown}: cannot read ({_gone(exc)})") from exc
 
     def inputs(self, skip_bad_records: bool = False) -> Iterator[tuple[int, Any]]:
         """``(index, SceneInput)`` in file order, as :meth:`scenes`; Parquet shards are read
@@ -86,7 +119,14 @@ class Source:
             for i, cols in enumerate(read_scene_columns(self.files[0], complete=False)):
                 yield i, SceneInput.from_columns(cols)
         except OSError as exc:
-            raise InputError(f"{self.files[0]}: cannot read ({describe_os_error(exc)})") from exc
+            raise InputError(f"{self.shown}: cannot read ({_gone(exc)})") from exc
+        except IntegrityError as exc:
+            if "missing" not in str(exc):
+                raise
+            raise InputError(
+                f"{self.shown}: source shard {self.name} is no longer usable (deleted or "
+                f"reconverted while the build ran: {exc}); rerun `scenegraph build`"
+            ) from None
 
     def read(self) -> Iterator[Any]:
         """The scenarios of this source in file order."""
@@ -94,7 +134,14 @@ class Source:
             yield scn
 
 
-def _tfrecord_scenes(path: Path, skip_bad_records: bool) -> Iterator[tuple[int, Any]]:
+def _gone(exc: OSError) -> str:
+    what = describe_os_error(exc)
+    if isinstance(exc, FileNotFoundError):
+        return f"{what}; deleted while the build ran? restore it and rerun `scenegraph build`"
+    return what
+
+
+def _tfrecord_scenes(path: Location, skip_bad_records: bool) -> Iterator[tuple[int, Any]]:
     from womd_io.codec import DecodeError, decode_scenario
     from womd_io.tfrecord import RecordError, iter_records
 
@@ -111,7 +158,7 @@ def _tfrecord_scenes(path: Path, skip_bad_records: bool) -> Iterator[tuple[int, 
         raise InputError(str(exc)) from None
 
 
-def _parquet_sources(p: Path, allow_partial: bool) -> tuple[Path, list[Source]]:
+def _parquet_sources(p: Location, allow_partial: bool) -> tuple[Location, list[Source]]:
     from womd_io.reader import usable_shards
 
     shards = usable_shards(p, allow_partial=allow_partial)
@@ -119,22 +166,22 @@ def _parquet_sources(p: Path, allow_partial: bool) -> tuple[Path, list[Source]]:
         raise CacheError(f"{p}: the Parquet dataset has no shards", ExitCode.INPUT)
     out = []
     for shard in shards:
-        files = {t: f for t, f in shard.files.items() if isinstance(f, Path)}
-        if len(files) != len(shard.files):  # usable_shards keeps a local input local
-            raise CacheError(f"{p}: scenegraph build reads local datasets only", ExitCode.INPUT)
+        files = {t: _resolved(f) for t, f in shard.files.items()}
         tables = ["scenarios"] + sorted(t for t in files if t != "scenarios")
         recs = shard.sidecar["files"]
         out.append(
             Source(
-                files["scenarios"].name,
-                tuple(files[t].resolve() for t in tables),
+                name_of(files["scenarios"]),
+                tuple(files[t] for t in tables),
                 "parquet",
                 tuple({"bytes": recs[t]["bytes"], "crc32c": recs[t]["crc32c"]} for t in tables),
             )
         )
-    first = shards[0].files["scenarios"]
-    assert isinstance(first, Path)  # checked in the loop
-    return first.parent.parent.resolve(), out
+    return parent_of(parent_of(out[0].files[0])), out
+
+
+def _resolved(loc: Location) -> Location:
+    return loc.resolve() if isinstance(loc, Path) else loc.rstrip("/")
 
 
 def _tfrecord_like(name: str) -> bool:
@@ -143,7 +190,7 @@ def _tfrecord_like(name: str) -> bool:
     return re.search(r"\.tfrecords?(-\d+-of-\d+)?(\.gz)?$|tfrecord-\d+-of-\d+$", name) is not None
 
 
-def _unique(root: Path, sources: list[Source]) -> list[Source]:
+def _unique(root: Location, sources: list[Source]) -> list[Source]:
     seen: dict[str, Source] = {}
     for s in sources:
         if s.name in seen:
@@ -157,7 +204,7 @@ def _unique(root: Path, sources: list[Source]) -> list[Source]:
 
 def discover_sources(
     src: str | os.PathLike[str], allow_partial: bool = False
-) -> tuple[Path, list[Source]]:
+) -> tuple[Location, list[Source]]:
     """``(root, shards)`` of an input, sorted by name so that every job sees the same list.
 
     Accepted: a womd_io Parquet dataset folder (``scenarios/``, ``tracks/``, ... with one file
@@ -165,9 +212,13 @@ def discover_sources(
     one Parquet file of such a dataset (its shard), a TFRecord file, or a folder of TFRecord
     files (one shard each). A Parquet dataset serves only its intact, finished shards: with
     ``allow_partial`` the others are left out with a ``womd_io.reader.PartialDatasetWarning``,
-    else they raise ``IntegrityError`` naming them.
+    else they raise ``IntegrityError`` naming them. ``src`` may be an fsspec URL
+    (:func:`_remote_sources`).
     """
-    p = Path(src).resolve()
+    where = location(src)
+    if not isinstance(where, Path):
+        return _remote_sources(where.rstrip("/"), allow_partial)
+    p = where.resolve()
     if not p.exists():
         raise FileNotFoundError(f"input {src} does not exist")
     if p.is_file():
@@ -184,45 +235,81 @@ def discover_sources(
     )
 
 
+def _remote_sources(url: str, allow_partial: bool) -> tuple[Location, list[Source]]:
+    """The sources of a URL: a womd_io dataset (its ``manifest.json`` or ``scenarios/``
+    folder), one Parquet file of one, a TFRecord file, a folder of TFRecord files (not
+    recursive) or a quoted glob pattern of them (``gs://b/training.tfrecord-*``)."""
+    if has_magic(url):
+        files = [str(f) for f in glob(url) if _tfrecord_like(name_of(f))]
+        if not files:
+            raise CacheError(f"{url}: matches no TFRecord file", ExitCode.INPUT)
+        root = parent_of(files[0])
+        return root, _unique(root, [Source(rel_name(f, root), (f,), "tfrecord") for f in files])
+    if url.endswith(".parquet"):
+        return _parquet_sources(url, allow_partial)
+    if is_file(join(url, "manifest.json")) or is_dir(join(url, "scenarios")):
+        return _parquet_sources(url, allow_partial)
+    if is_dir(url):
+        files = sorted(str(join(url, n)) for n in list_names(url) if _tfrecord_like(n))
+        if files:
+            return url, [Source(name_of(f), (f,), "tfrecord") for f in files]
+        raise CacheError(
+            f"{url}: neither a womd_io Parquet dataset (manifest.json) nor TFRecords",
+            ExitCode.INPUT,
+        )
+    if not is_file(url):
+        raise FileNotFoundError(2, "input does not exist (or is not reachable)", url)
+    return parent_of(url), [Source(name_of(url), (url,), "tfrecord")]
+
+
 def file_fingerprint(
-    path: Path, with_hash: bool = False, recorded: dict[str, Any] | None = None
+    path: Location, with_hash: bool = False, recorded: dict[str, Any] | None = None
 ) -> dict[str, Any]:
     """``{"bytes", "mtime_ns"}`` of a source file, with its ``crc32c`` when ``with_hash``.
 
     ``recorded``: the file's ``{"bytes", "crc32c"}`` from its womd_io shard sidecar; when the
     size matches, that CRC-32C is taken instead of reading the file once more (womd_io computed
     it from the bytes it wrote, and the build reads the file with Parquet page checksums on).
+    A remote file has ``{"bytes", "version"}`` (its ETag or generation) instead.
     """
+    if not isinstance(path, Path):
+        out = remote_fingerprint(path)
+        if with_hash:
+            known = recorded is not None and recorded.get("bytes") == out["bytes"]
+            out["crc32c"] = recorded["crc32c"] if recorded and known else crc32c_file(path)
+        return out
     st = path.stat()
-    out: dict[str, Any] = {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
+    out = {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
     if with_hash:
         known = recorded is not None and recorded.get("bytes") == st.st_size
         out["crc32c"] = recorded["crc32c"] if recorded is not None and known else crc32c_file(path)
     return out
 
 
-def source_fingerprint(root: Path, s: Source, with_hash: bool = False) -> dict[str, Any]:
+def source_fingerprint(root: Location, s: Source, with_hash: bool = False) -> dict[str, Any]:
     recorded = s.recorded or (None,) * len(s.files)
     return {
         "name": s.name,
         "kind": s.kind,
         "files": {
-            str(f.relative_to(root)): file_fingerprint(f, with_hash, rec)
+            rel_name(f, root): file_fingerprint(f, with_hash, rec)
             for f, rec in zip(s.files, recorded, strict=True)
         },
     }
 
 
-def same_files(recorded: dict[str, Any], root: Path) -> str | None:
+def same_files(recorded: dict[str, Any], root: Location) -> str | None:
     """``None`` when the files of a recorded source fingerprint are unchanged, else why."""
     for rel, fp in recorded["files"].items():
-        f = root / rel
-        if not f.exists():
+        f = join(root, *rel.split("/")) if is_remote(root) else Path(root) / rel
+        try:
+            now = file_fingerprint(f)
+        except FileNotFoundError:
             return f"source file {f} no longer exists"
-        st = f.stat()
-        if st.st_size != fp["bytes"]:
-            return f"source file {f} changed size ({fp['bytes']} -> {st.st_size} bytes)"
-        if st.st_mtime_ns != fp["mtime_ns"]:
+        if now["bytes"] != fp["bytes"]:
+            return f"source file {f} changed size ({fp['bytes']} -> {now['bytes']} bytes)"
+        stamp = "version" if is_remote(f) else "mtime_ns"
+        if now[stamp] != fp.get(stamp):
             if "crc32c" not in fp or crc32c_file(f) != fp["crc32c"]:
                 return f"source file {f} was modified after the cache was built"
     return None
@@ -274,7 +361,11 @@ def write_shard(graphs: Iterable[SceneGraph], path: Path, config: GraphConfig) -
 
 
 def _shard_graphs(
-    source: Source, cfg: GraphConfig, on_error: OnError, skipped: list[dict[str, Any]]
+    source: Source,
+    cfg: GraphConfig,
+    on_error: OnError,
+    skipped: list[dict[str, Any]],
+    progress: Callable[[int], None],
 ) -> Iterator[SceneGraph]:
     from scenegraph.build import build_scene_graph
 
@@ -283,22 +374,82 @@ def _shard_graphs(
             skipped.append({"index": i, "scenario_id": None, "error": str(scn)})
             continue
         try:
-            yield build_scene_graph(scn, cfg)
+            g = build_scene_graph(scn, cfg)
         except ValueError as exc:
             if on_error is OnError.FAIL:
-                raise InputError(f"{source.files[0]}, scene {i}: {exc}") from exc
+                raise InputError(f"{source.shown}, scene {i}: {exc}") from exc
             skipped.append({"index": i, "scenario_id": scn.scenario_id, "error": str(exc)})
+            continue
+        yield g
+        progress(1)
+
+
+@contextmanager
+def _local_source(root: Location, source: Source) -> Iterator[tuple[Source, dict[str, Any]]]:
+    """``(source as local files, its fingerprint)``: a local source as it is; a remote one
+    downloaded once into a staging folder and checked (``scenegraph.cache_stage``)."""
+    if not is_remote(root):
+        yield source, source_fingerprint(root, source, with_hash=True)
+        return
+    with stage_dir("scenegraph-source-") as stage:
+        if source.kind == "parquet":  # the womd_io sidecar first: the staged copy is a dataset
+            shard = source.name[: -len(".parquet")]
+            side = f"shards/{shard}.json"
+            stage_sidecar(str(join(root, *side.split("/"))), stage / side, source.name)
+        files: list[Location] = []
+        fps: dict[str, Any] = {}
+        recorded = source.recorded or (None,) * len(source.files)
+        for f, rec in zip(source.files, recorded, strict=True):
+            rel = rel_name(f, root)
+            before = remote_fingerprint(str(f))
+            local = stage.joinpath(*rel.split("/"))
+            crc = download(str(f), local, source.name)
+            size = local.stat().st_size
+            want = rec if rec is not None else {"bytes": before["bytes"], "crc32c": crc}
+            if size != want["bytes"] or crc != want["crc32c"]:
+                raise InputError(
+                    f"{f}: source shard {source.name} changed while the build read it "
+                    f"({size} bytes, CRC-32C {crc}; expected {want['bytes']} bytes, "
+                    f"{want['crc32c']}); rerun `scenegraph build`"
+                )
+            fps[rel] = {**before, "crc32c": crc}
+            files.append(local)
+        staged = Source(source.name, tuple(files), source.kind, source.recorded, source.files)
+        yield staged, {"name": source.name, "kind": source.kind, "files": fps}
 
 
 def build_one_shard(
-    root: str, source: Source, shard_file: str, config_json: str, on_error: str = "fail"
+    root: str,
+    source: Source,
+    shard_file: str,
+    config_json: str,
+    on_error: str = "fail",
+    progress: Callable[[int], None] = lambda n: None,
 ) -> dict[str, Any]:
-    """Worker: read one source shard, build every scene, write the shard and its sidecar."""
+    """Worker: read one source shard, build every scene, write the shard and its sidecar.
+
+    ``root`` and ``shard_file`` are local paths or URLs; a remote shard is written locally and
+    uploaded with its sidecar last (``scenegraph.cache_stage``). ``progress(1)`` per scene."""
     cfg = GraphConfig.from_dict(json.loads(config_json))
-    fp = source_fingerprint(Path(root), source, with_hash=True)
-    path = Path(shard_file)
+    dest = location(shard_file)
+    mode = OnError(on_error)
+    with _local_source(location(root), source) as (local, fp):
+        if isinstance(dest, Path):
+            return _build_into(local, fp, dest, cfg, mode, progress)
+        with stage_dir("scenegraph-shard-") as stage:
+            arrow = stage / name_of(dest)
+            side = _build_into(local, fp, arrow, cfg, mode, progress)
+            with _writing(Path(str(dest))):
+                publish_shard(arrow, arrow.with_suffix(".json"), dest)
+            return side
+
+
+def _build_into(
+    source: Source, fp: dict[str, Any], path: Path, cfg: GraphConfig, mode: OnError,
+    progress: Callable[[int], None],
+) -> dict[str, Any]:  # fmt: skip
     skipped: list[dict[str, Any]] = []
-    w = write_shard(_shard_graphs(source, cfg, OnError(on_error), skipped), path, cfg)
+    w = write_shard(_shard_graphs(source, cfg, mode, skipped, progress), path, cfg)
     side = {
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
@@ -319,13 +470,49 @@ def build_one_shard(
     return side
 
 
-def cache_dir_for(out_dir: str | os.PathLike[str], config: GraphConfig) -> Path:
-    """The directory of the cache for ``config`` under ``out_dir``."""
-    return Path(out_dir) / config.config_hash()[:16]
+#: one shard for an engine: (source root, source, shard file, config JSON, on_error)
+BuildJob = tuple[str, Source, str, str, str]
+
+
+@dataclass(frozen=True)
+class ShardFailure:
+    """A job's error carried back to this process (the exit code survives pickling)."""
+
+    error: UserError
+    exit_code: int
+
+
+def build_job(job: BuildJob, progress: Callable[[int], None]) -> dict[str, Any] | ShardFailure:
+    """:func:`build_one_shard` of one job, as the engines run it (``womd_io.engine``). An
+    error the user can act on comes back as a :class:`ShardFailure`, raised in this process,
+    so Ray does not report it as a lost worker."""
+    try:
+        return build_one_shard(*job, progress=progress)
+    except UserError as exc:
+        return ShardFailure(exc, int(exc.exit_code))
+
+
+def _describe_job(job: BuildJob) -> str:
+    return f"{job[1].shown} (source shard {job[1].name})"
+
+
+@overload
+def cache_dir_for(out_dir: os.PathLike[str], config: GraphConfig) -> Path: ...
+@overload
+def cache_dir_for(out_dir: str, config: GraphConfig) -> Location: ...
+def cache_dir_for(out_dir: str | os.PathLike[str], config: GraphConfig) -> Location:
+    """The directory of the cache for ``config`` under ``out_dir`` (a ``Path`` for a local
+    ``out_dir``, a URL for a remote one)."""
+    return join(location(out_dir), config.config_hash()[:16])
+
+
+def _sidecar_of(shard_file: Location) -> Location:
+    name = name_of(shard_file)
+    return join(parent_of(shard_file), name[: -len(".arrow")] + ".json")
 
 
 def sidecar_ok(
-    side_path: Path, cfg_hash: str, root: Path, source: Source, on_error: OnError
+    side_path: Location, cfg_hash: str, root: Location, source: Source, on_error: OnError
 ) -> bool:
     """True when the shard of ``side_path`` is built, intact (full CRC-32C) and up to date."""
     try:
@@ -337,19 +524,19 @@ def sidecar_ok(
     if side.get("status") != "done" or (on_error is OnError.FAIL and side.get("skipped")):
         return False
     rec = side.get("source", {})
-    if set(rec.get("files", {})) != {str(f.relative_to(root)) for f in source.files}:
+    if set(rec.get("files", {})) != {rel_name(f, root) for f in source.files}:
         return False
     if rec.get("name") != source.name or same_files(rec, root) is not None:
         return False
     try:
-        check_file(side_path.with_name(side["file"]["file"]), side["file"], full=True)
+        check_file(join(parent_of(side_path), side["file"]["file"]), side["file"], full=True)
     except (IntegrityError, KeyError, TypeError):
         return False
     return True
 
 
 # ---------------------------------------------------------------------------- manifest
-def manifest_view(cache: Path, header: dict[str, Any]) -> dict[str, Any]:
+def manifest_view(cache: Location, header: dict[str, Any]) -> dict[str, Any]:
     """The manifest: ``header`` plus the state of every shard as its sidecar tells it.
 
     ``status``: ``done`` or ``missing`` per shard file; ``skipped``: the scenes left out by
@@ -360,7 +547,7 @@ def manifest_view(cache: Path, header: dict[str, Any]) -> dict[str, Any]:
     skipped: list[dict[str, Any]] = []
     for fname, src in zip(header["shards"], header["sources"], strict=True):
         try:
-            side = read_sealed(cache / Path(fname).with_suffix(".json"))
+            side = read_sealed(_sidecar_of(join(cache, fname)))
             ok = side.get("status") == "done" and side.get("config_hash") == header["config_hash"]
         except CacheError:
             ok = False
@@ -370,12 +557,12 @@ def manifest_view(cache: Path, header: dict[str, Any]) -> dict[str, Any]:
     return {**header, "status": status, "skipped": skipped}
 
 
-def refresh_manifest(cache: Path, header: dict[str, Any]) -> dict[str, Any]:
+def refresh_manifest(cache: Location, header: dict[str, Any]) -> dict[str, Any]:
     """Write the manifest view until the sidecars on disk still give it after the write."""
-    path = cache / MANIFEST
+    path = join(cache, MANIFEST)
     view = manifest_view(cache, header)
     for _ in range(100):
-        with _writing(path):
+        with _writing(Path(str(path))):
             write_sealed(path, view)
         again = manifest_view(cache, header)
         if again == view:
@@ -384,38 +571,41 @@ def refresh_manifest(cache: Path, header: dict[str, Any]) -> dict[str, Any]:
     return view  # pragma: no cover - sidecars changing 100 times in a row
 
 
-def _check_out(out: Path) -> None:
+def _check_out(out: Location) -> None:
     """Refuse an ``--out`` that is a file or an artifact folder itself (one line, exit 3)."""
-    if out.exists() and not out.is_dir():
+    if isinstance(out, Path) and out.exists() and not out.is_dir():
         raise OutputError(f"{out}: is a file; --out must be a folder (the cache root)")
-    if (out / MANIFEST).is_file():
+    if is_remote(out) and is_file(out):
+        raise OutputError(f"{out}: is a file; --out must be a folder (the cache root)")
+    manifest = join(out, MANIFEST)
+    if is_file(manifest):
         try:
-            fmt = json.loads((out / MANIFEST).read_bytes()).get("format")
+            fmt = json.loads(read_bytes(manifest)).get("format")
         except (ValueError, AttributeError, OSError):
             fmt = None
         what = "a graph cache itself" if fmt == FORMAT_NAME else f"another artifact ({fmt})"
-        hint = f"; give its parent {out.parent}" if fmt == FORMAT_NAME else ""
+        hint = f"; give its parent {parent_of(out)}" if fmt == FORMAT_NAME else ""
         raise OutputError(f"{out}: holds {what} ({MANIFEST}); --out must be the cache root{hint}")
 
 
 def _header(
-    cfg: GraphConfig, parquet_dir: str | os.PathLike[str], root: Path, sources: list[Source]
+    cfg: GraphConfig, parquet_dir: str | os.PathLike[str], root: Location, sources: list[Source]
 ) -> dict[str, Any]:
     return {
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
         "config": cfg.to_dict(),
         "config_hash": cfg.config_hash(),
-        "source_input": str(Path(parquet_dir).resolve()),
-        "source_root": str(root),
+        "source_input": canonical(location(parquet_dir)),
+        "source_root": canonical(root),
         "sources": [source_fingerprint(root, s) for s in sources],
         "shards": [f"shard-{k:05d}.arrow" for k in range(len(sources))],
     }
 
 
-def _check_same_input(cache: Path, header: dict[str, Any]) -> None:
+def _check_same_input(cache: Location, header: dict[str, Any]) -> None:
     try:
-        old = read_sealed(cache / MANIFEST)
+        old = read_sealed(join(cache, MANIFEST))
     except CacheError:
         return  # none yet, or broken or older: the manifest is a view, rewritten below
     if old.get("source_input") != header["source_input"]:
@@ -425,6 +615,22 @@ def _check_same_input(cache: Path, header: dict[str, Any]) -> None:
         )
 
 
+@overload
+def build_cache(
+    parquet_dir: str | os.PathLike[str], out_dir: os.PathLike[str], config: GraphConfig | None = ...,
+    workers: int = ..., shard_index: int = ..., num_shards: int = ...,
+    progress: bool | Callable[[int, int], None] = ..., on_error: OnError | str = ...,
+    allow_partial: bool = ..., *, engine: EngineKind | str = ..., ray_address: str | None = ...,
+    max_retries: int = ...,
+) -> Path: ...  # fmt: skip
+@overload
+def build_cache(
+    parquet_dir: str | os.PathLike[str], out_dir: str, config: GraphConfig | None = ...,
+    workers: int = ..., shard_index: int = ..., num_shards: int = ...,
+    progress: bool | Callable[[int, int], None] = ..., on_error: OnError | str = ...,
+    allow_partial: bool = ..., *, engine: EngineKind | str = ..., ray_address: str | None = ...,
+    max_retries: int = ...,
+) -> Location: ...  # fmt: skip
 def build_cache(
     parquet_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -435,13 +641,20 @@ def build_cache(
     progress: bool | Callable[[int, int], None] = False,
     on_error: OnError | str = OnError.FAIL,
     allow_partial: bool = False,
-) -> Path:
+    *,
+    engine: EngineKind | str = EngineKind.LOCAL,
+    ray_address: str | None = None,
+    max_retries: int = 3,
+) -> Location:
     """Build (or resume) the cache of ``parquet_dir`` for ``config``; returns its directory.
 
-    ``parquet_dir``: a womd_io Parquet dataset, or TFRecord file(s). The cache goes to
-    ``out_dir/<config_hash[:16]>``. This job builds the sources ``k`` with
-    ``k % num_shards == shard_index`` (all when ``num_shards == 1``) with ``workers``
-    processes; finished, intact, unchanged shards are skipped. Any number of jobs may build
+    ``parquet_dir``: a womd_io Parquet dataset, or TFRecord file(s); a local path or an fsspec
+    URL (``gs://``, ``s3://``, ``https://``, ``file://``, ``memory://``), as is ``out_dir``.
+    The cache goes to ``out_dir/<config_hash[:16]>``. This job builds the sources ``k`` with
+    ``k % num_shards == shard_index`` (all when ``num_shards == 1``) on ``engine``: ``local``
+    (``workers`` processes) or ``ray`` (one Ray task per shard on the cluster at
+    ``ray_address``, or a local Ray of ``workers`` CPUs; ``max_retries`` per task when its
+    worker dies); finished, intact, unchanged shards are skipped. Any number of jobs may build
     into one ``out_dir`` at once and be killed at any time; a rerun gives the bytes of one
     clean run. ``on_error``: ``fail`` (stop at the first bad scene, naming it) or ``skip``
     (leave bad scenes out; the sidecars and the manifest list them). ``progress``: ``True``
@@ -453,13 +666,14 @@ def build_cache(
     mode = OnError(on_error)
     if num_shards < 1 or not 0 <= shard_index < num_shards:
         raise ValueError(f"need 0 <= shard_index < num_shards, got {shard_index}, {num_shards}")
+    out = location(out_dir)
+    eng = engine_for(engine, workers, ray_address, [out, location(parquet_dir)], max_retries)
     root, sources = discover_sources(parquet_dir, allow_partial)
-    out = Path(out_dir)
     _check_out(out)
     cache = cache_dir_for(out, cfg)
-    with _writing(cache):
-        cache.mkdir(parents=True, exist_ok=True)
-    remove_dead_temps([cache])
+    with _writing(Path(str(cache))):
+        make_dirs(cache)
+    _remove_dead_temps(cache)
     header = _header(cfg, parquet_dir, root, sources)
     _check_same_input(cache, header)
     refresh_manifest(cache, header)
@@ -468,74 +682,100 @@ def build_cache(
         for k in range(len(sources))
         if k % num_shards == shard_index
         and not sidecar_ok(
-            cache / f"shard-{k:05d}.json", header["config_hash"], root, sources[k], mode
+            join(cache, f"shard-{k:05d}.json"), header["config_hash"], root, sources[k], mode
         )
     ]
-    jobs = [(str(root), sources[k], str(cache / f"shard-{k:05d}.arrow"), cfg.canonical_json(),
-             mode.value) for k in todo]  # fmt: skip
+    jobs: list[BuildJob] = [
+        (str(root), sources[k], str(join(cache, f"shard-{k:05d}.arrow")), cfg.canonical_json(),
+         mode.value) for k in todo
+    ]  # fmt: skip
     try:
-        _run_jobs(jobs, workers, progress)
+        _run_jobs(jobs, eng, progress)
     except BaseException:
         with suppress(UserError, OSError):  # keep the first error, not a follow-up one
+            _remove_dead_temps(cache)
             refresh_manifest(cache, header)
         raise
+    _remove_dead_temps(cache)  # a worker killed mid-shard (its job rerun) left its temps
     refresh_manifest(cache, header)
     return cache
 
 
+def _remove_dead_temps(cache: Location) -> None:
+    """Local caches only: a remote cache gets no temporary files (shards are staged)."""
+    if isinstance(cache, Path):
+        remove_dead_temps([cache])
+
+
+class _Bar:
+    """Progress over shards with a scene count: a rich bar on stderr, or ``(done, total)``
+    to a callable after every shard."""
+
+    def __init__(self, total: int, progress: bool | Callable[[int, int], None]) -> None:
+        self.total, self.done, self.scenes = total, 0, 0
+        self.callback = progress if callable(progress) else None
+        self.bar: Any = None
+        if progress is True:
+            from rich.console import Console
+            from rich.progress import Progress
+
+            self.bar = Progress(console=Console(stderr=True))
+            self.task = self.bar.add_task("graph shards (0 scenes)", total=total)
+            self.bar.start()
+
+    def scene(self, n: int) -> None:
+        self.scenes += n
+        self._show()
+
+    def shard(self) -> None:
+        self.done += 1
+        self._show()
+        if self.callback is not None:
+            self.callback(self.done, self.total)
+
+    def _show(self) -> None:
+        if self.bar is not None:
+            what = f"graph shards ({self.scenes} scenes)"
+            self.bar.update(self.task, completed=self.done, description=what)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
 def _run_jobs(
-    jobs: list[tuple[str, Source, str, str, str]],
-    workers: int,
-    progress: bool | Callable[[int, int], None],
+    jobs: list[BuildJob], engine: Engine, progress: bool | Callable[[int, int], None]
 ) -> None:
-    total = len(jobs)
-    bar: Any = None
-    task: Any = None
-    if progress is True:
-        from rich.progress import Progress
+    """Run the shard jobs on ``engine``; the first failure stops the run and is raised here."""
+    bar = _Bar(len(jobs), progress)
+    failed: list[ShardFailure] = []
 
-        bar = Progress()
-        bar.start()
-        task = bar.add_task("building graph shards", total=total)
-
-    def tick(done: int, scenes: int) -> None:
-        if bar is not None:
-            bar.update(task, completed=done, description=f"graph shards ({scenes} scenes)")
-        elif callable(progress):
-            progress(done, total)
+    def on_result(res: dict[str, Any] | ShardFailure) -> bool:
+        if isinstance(res, ShardFailure):
+            failed.append(res)
+            return False
+        bar.shard()
+        return True
 
     try:
-        scenes = 0
-        if workers <= 1 or total <= 1:
-            for i, job in enumerate(jobs):
-                scenes += build_one_shard(*job)["num_scenes"]
-                tick(i + 1, scenes)
-        else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
-            from womd_io.workers import exit_with_parent
-
-            ctx = mp.get_context("spawn")
-            # workers exit when this process is killed (kill -9 leaves no orphans), as in convert
-            with ProcessPoolExecutor(
-                max_workers=workers, mp_context=ctx, initializer=exit_with_parent,
-                initargs=(os.getpid(),),
-            ) as ex:  # fmt: skip
-                futs = [ex.submit(build_one_shard, *job) for job in jobs]
-                for i, fut in enumerate(as_completed(futs)):
-                    scenes += fut.result()["num_scenes"]
-                    tick(i + 1, scenes)
+        run_engine(jobs, build_job, engine, on_progress=bar.scene, on_result=on_result,
+                   describe=_describe_job)  # fmt: skip
     finally:
-        if bar is not None:
-            bar.stop()
+        bar.close()
+    if failed:
+        err = failed[0].error
+        err.exit_code = ExitCode(failed[0].exit_code)
+        raise err
 
 
 __all__ = [
+    "BuildJob",
     "OnError",
+    "ShardFailure",
     "ShardWrite",
     "Source",
     "build_cache",
+    "build_job",
     "build_one_shard",
     "cache_dir_for",
     "discover_sources",

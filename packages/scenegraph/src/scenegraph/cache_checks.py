@@ -47,13 +47,14 @@ def seal(obj: dict[str, Any]) -> dict[str, Any]:
     return {**obj, SEAL: crc.hexdigest()}
 
 
-def write_sealed(path: Path, obj: dict[str, Any]) -> None:
+def write_sealed(path: Path | str, obj: dict[str, Any]) -> None:
     """Write ``seal(obj)`` atomically as stable JSON (equal content gives equal bytes)."""
     write_json(path, seal(obj))
 
 
-def read_sealed(path: Path) -> dict[str, Any]:
-    """A sealed JSON record; :class:`CacheError` naming ``path`` when broken or tampered."""
+def read_sealed(path: Path | str) -> dict[str, Any]:
+    """A sealed JSON record (a local path or a URL); :class:`CacheError` naming ``path`` when
+    broken or tampered."""
     try:
         obj = read_json(path)
     except IntegrityError as exc:

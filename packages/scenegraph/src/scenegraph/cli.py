@@ -7,8 +7,6 @@ The console entry point is :func:`main`: errors are one line with the exit code 
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import typer
 
 from scenegraph.config import PRESETS, GraphConfig
@@ -25,13 +23,20 @@ app = typer.Typer(
 
 @app.command(
     "build",
-    epilog="Example: scenegraph build data/parquet --out data/graphs --preset paper --workers 4",
+    epilog="Example: scenegraph build data/parquet --out data/graphs --preset paper --workers 4"
+    "   (remote, on Ray: scenegraph build gs://bucket/womd/parquet --out gs://bucket/womd/graphs "
+    "--engine ray --ray-address auto)",
 )
 def build_cmd(
-    parquet_dir: Path = typer.Argument(
-        ..., help="womd_io Parquet dataset (or TFRecord file/directory)", exists=True
+    parquet_dir: str = typer.Argument(
+        ...,
+        metavar="PARQUET_DIR",
+        help="womd_io Parquet dataset (or TFRecord file/directory): a path or an fsspec URL "
+        "(gs://, s3://, https://, file://)",
     ),
-    out: Path = typer.Option(..., "--out", help="cache root; the cache is OUT/<config hash>"),
+    out: str = typer.Option(
+        ..., "--out", help="cache root, a path or a URL; the cache is OUT/<config hash>"
+    ),
     preset: str = typer.Option("paper", help=f"config preset: {', '.join(sorted(PRESETS))}"),
     radius: float | None = typer.Option(None, help="A2L radius in m (overrides the preset)"),
     strategy: str | None = typer.Option(
@@ -40,7 +45,15 @@ def build_cmd(
     max_lane_length: float | None = typer.Option(
         None, help="cut lanes longer than this (m) into pieces; default: no cut"
     ),
-    workers: int = typer.Option(1, min=1, help="parallel processes (one shard each)"),
+    workers: int = typer.Option(
+        1, min=1, help="parallel processes (one shard each), or the CPUs of a local Ray"
+    ),
+    engine: str = typer.Option(
+        "local", help="local (a process pool) or ray (one Ray task per shard, retried by Ray)"
+    ),
+    ray_address: str | None = typer.Option(
+        None, help="the Ray cluster to join (auto, ray://HOST:10001); default: a local Ray"
+    ),
     shard_index: int = typer.Option(0, min=0, help="this job's index in a job array"),
     num_shards: int = typer.Option(1, min=1, help="number of jobs in the job array"),
     progress: bool = typer.Option(True, help="show a progress bar"),
@@ -58,9 +71,13 @@ def build_cmd(
 
     Several jobs (--shard-index/--num-shards, or plain reruns) may build into one OUT at once
     and be killed at any time; a rerun finishes the work and gives the bytes of one clean run.
-    Exit codes: 0 done, 1 bad input, 2 done with skipped scenes (--on-error skip; listed in the
-    manifest), 3 OUT cannot be written.
+    Exit codes: 0 done, 1 bad input (or a shard whose Ray worker died beyond the retries),
+    2 done with skipped scenes (--on-error skip; listed in the manifest), 3 OUT cannot be
+    written.
     """
+    from womd_io.engine import EngineKind
+    from womd_io.storage import join
+
     from scenegraph.cache import OnError, build_cache, open_cache, read_manifest
 
     try:
@@ -73,6 +90,10 @@ def build_cmd(
         raise typer.BadParameter(f"--shard-index {shard_index} must be < --num-shards {num_shards}")
     if on_error not in {m.value for m in OnError}:
         raise typer.BadParameter(f"--on-error must be fail or skip, got {on_error!r}")
+    if engine not in {k.value for k in EngineKind}:
+        raise typer.BadParameter(f"--engine must be local or ray, got {engine!r}")
+    if ray_address is not None and engine != EngineKind.RAY:
+        raise typer.BadParameter("--ray-address needs --engine ray")
     path = build_cache(
         parquet_dir,
         out,
@@ -83,6 +104,8 @@ def build_cmd(
         progress=progress,
         on_error=on_error,
         allow_partial=allow_partial,
+        engine=engine,
+        ray_address=ray_address,
     )
     typer.echo(f"cache: {path} ({cfg.describe()}, config hash {cfg.config_hash()[:16]})")
     if num_shards == 1:
@@ -94,7 +117,7 @@ def build_cmd(
     if skipped:
         first = "; ".join(f"{s['source']} scene {s['index']}: {s['error']}" for s in skipped[:3])
         typer.echo(
-            f"warning: skipped {len(skipped)} scene(s), listed in {path / 'manifest.json'}: "
+            f"warning: skipped {len(skipped)} scene(s), listed in {join(path, 'manifest.json')}: "
             f"{first}",
             err=True,
         )
@@ -106,7 +129,9 @@ def build_cmd(
     epilog="Example: scenegraph verify data/graphs   (a cache root or one cache directory)",
 )
 def verify_cmd(
-    cache: Path = typer.Argument(..., help="graph cache directory, or the root holding several"),
+    cache: str = typer.Argument(
+        ..., metavar="CACHE", help="graph cache directory, or the root holding several (a path or a URL)"
+    ),
 ) -> None:
     """Check every byte (CRC-32C) and every scene (structure) of the graph cache(s) at CACHE.
 

@@ -11,6 +11,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from womd_io.storage import Location, is_dir, is_file, join, list_names, location
+
 from scenegraph.cache_checks import CacheError
 from scenegraph.cache_schema import MANIFEST
 
@@ -19,7 +21,7 @@ from scenegraph.cache_schema import MANIFEST
 class VerifyReport:
     """Outcome of :func:`verify_caches`: shards checked, bytes read, problems (one line each)."""
 
-    caches: list[Path] = field(default_factory=list)
+    caches: list[Location] = field(default_factory=list)
     shards: int = 0
     scenes: int = 0
     bytes: int = 0
@@ -40,19 +42,19 @@ class VerifyReport:
         )
 
 
-def cache_dirs(path: Path) -> list[Path]:
+def cache_dirs(path: Location) -> list[Location]:
     """``path`` when it is a cache, else the caches directly under it (one per config)."""
-    if (path / MANIFEST).is_file():
+    if is_file(join(path, MANIFEST)):
         return [path]
-    if not path.is_dir():
+    if not is_dir(path):
         raise CacheError(f"{path}: no such folder")
-    subs = sorted(d for d in path.iterdir() if (d / MANIFEST).is_file())
+    subs = [join(path, n) for n in sorted(list_names(path)) if is_file(join(path, n, MANIFEST))]
     if not subs:
         raise CacheError(f"{path}: no graph cache here (no {MANIFEST})")
     return subs
 
 
-def _verify_shard(cache: Path, k: int, manifest: dict, report: VerifyReport) -> None:
+def _verify_shard(cache: Location, k: int, manifest: dict, report: VerifyReport) -> None:
     from scenegraph.cache import GraphCache, load_shard
 
     fname = manifest["shards"][k]
@@ -65,12 +67,13 @@ def _verify_shard(cache: Path, k: int, manifest: dict, report: VerifyReport) -> 
 
 
 def verify_caches(path: str | Path) -> VerifyReport:
-    """Check every shard of the cache(s) at ``path``; problems are collected, not raised."""
+    """Check every shard of the cache(s) at ``path`` (a local path or a URL); problems are
+    collected, not raised."""
     from scenegraph.cache import read_manifest
 
     report = VerifyReport()
     t0 = time.perf_counter()
-    for cache in cache_dirs(Path(path)):
+    for cache in cache_dirs(location(path)):
         report.caches.append(cache)
         try:
             manifest = read_manifest(cache)

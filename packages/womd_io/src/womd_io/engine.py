@@ -251,7 +251,8 @@ def _run_ray(
                         ray.cancel(p)
                     raise EngineError(
                         f"{describe(owner[ref])}: Ray task failed after "
-                        f"{engine.max_retries} retries: {_first_line(exc)}"
+                        f"{engine.max_retries} retries: {_first_line(exc)}; rerun the command "
+                        "to finish (what is done is kept)"
                     ) from None
                 on_progress(counted.units)
                 if not on_result(counted.result):
