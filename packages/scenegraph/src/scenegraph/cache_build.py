@@ -43,6 +43,7 @@ from womd_io.storage import (
     name_of,
     parent_of,
     read_bytes,
+    version_of,
 )
 
 from scenegraph.cache_checks import CacheError, read_sealed, write_sealed
@@ -55,6 +56,7 @@ from scenegraph.cache_schema import (
 )
 from scenegraph.cache_stage import (
     download,
+    gone,
     publish_shard,
     rel_name,
     remote_fingerprint,
@@ -247,6 +249,12 @@ def _remote_sources(url: str, allow_partial: bool) -> tuple[Location, list[Sourc
         return root, _unique(root, [Source(rel_name(f, root), (f,), "tfrecord") for f in files])
     if url.endswith(".parquet"):
         return _parquet_sources(url, allow_partial)
+    if _tfrecord_like(name_of(url)):
+        try:  # one shard: the first read is its own (is_file hides refused credentials)
+            version_of(url)
+            return parent_of(url), [Source(name_of(url), (url,), "tfrecord")]
+        except FileNotFoundError:
+            pass  # a folder named like a shard, or nothing: see below
     if is_file(join(url, "manifest.json")) or is_dir(join(url, "scenarios")):
         return _parquet_sources(url, allow_partial)
     if is_dir(url):
@@ -389,7 +397,11 @@ def _local_source(root: Location, source: Source) -> Iterator[tuple[Source, dict
     """``(source as local files, its fingerprint)``: a local source as it is; a remote one
     downloaded once into a staging folder and checked (``scenegraph.cache_stage``)."""
     if not is_remote(root):
-        yield source, source_fingerprint(root, source, with_hash=True)
+        try:
+            fp = source_fingerprint(root, source, with_hash=True)
+        except FileNotFoundError as exc:
+            raise gone(exc.filename or source.shown, source.name) from None
+        yield source, fp
         return
     with stage_dir("scenegraph-source-") as stage:
         if source.kind == "parquet":  # the womd_io sidecar first: the staged copy is a dataset
@@ -401,7 +413,10 @@ def _local_source(root: Location, source: Source) -> Iterator[tuple[Source, dict
         recorded = source.recorded or (None,) * len(source.files)
         for f, rec in zip(source.files, recorded, strict=True):
             rel = rel_name(f, root)
-            before = remote_fingerprint(str(f))
+            try:
+                before = remote_fingerprint(str(f))
+            except FileNotFoundError:
+                raise gone(f, source.name) from None
             local = stage.joinpath(*rel.split("/"))
             crc = download(str(f), local, source.name)
             size = local.stat().st_size
@@ -668,8 +683,8 @@ def build_cache(
         raise ValueError(f"need 0 <= shard_index < num_shards, got {shard_index}, {num_shards}")
     out = location(out_dir)
     eng = engine_for(engine, workers, ray_address, [out, location(parquet_dir)], max_retries)
+    _check_out(out)  # before the sources are listed: an unusable --out fails fast
     root, sources = discover_sources(parquet_dir, allow_partial)
-    _check_out(out)
     cache = cache_dir_for(out, cfg)
     with _writing(Path(str(cache))):
         make_dirs(cache)

@@ -40,7 +40,15 @@ from womd_io.storage import (
     version_of,
 )
 
-__all__ = ["rel_name", "download", "stage_dir", "publish_shard", "remote_fingerprint"]
+__all__ = [
+    "rel_name",
+    "gone",
+    "download",
+    "stage_sidecar",
+    "stage_dir",
+    "publish_shard",
+    "remote_fingerprint",
+]
 
 _CHUNK = 1 << 22
 
@@ -62,6 +70,14 @@ def remote_fingerprint(url: str) -> dict[str, Any]:
     return {"bytes": v["size"], "version": v["version"]}
 
 
+def gone(f: Location, shard: str) -> InputError:
+    """The error of a source file that disappeared after the build listed it."""
+    return InputError(
+        f"{f}: source shard {shard} is gone (deleted or moved while the build ran); restore it, "
+        "or rerun `scenegraph build` to list the sources again"
+    )
+
+
 def download(url: str, dest: Path, shard: str) -> str:
     """Copy ``url`` to ``dest`` in one pass; returns the CRC-32C of the bytes. Any failure is
     an :class:`InputError` naming the file and the shard."""
@@ -73,10 +89,7 @@ def download(url: str, dest: Path, shard: str) -> str:
                 crc.update(chunk)
                 out.write(chunk)
     except FileNotFoundError:
-        raise InputError(
-            f"{url}: source shard {shard} is gone (deleted or moved while the build ran); "
-            "restore it, or list the sources again by rerunning `scenegraph build`"
-        ) from None
+        raise gone(url, shard) from None
     except UserError:
         raise
     except Exception as exc:  # the client's errors while streaming (a reset connection)

@@ -1,0 +1,307 @@
+"""``scenegraph build`` and the cache readers on fsspec URLs (memory://, file://, an HTTP server
+on 127.0.0.1), and faults: a missing extra, missing or refused credentials, a source shard
+deleted while the build runs. The cache shards must have the bytes of a local build."""
+
+from __future__ import annotations
+
+import collections
+import functools
+import http.server
+import importlib
+import importlib.util
+import json
+import sys
+import threading
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import fsspec
+import pytest
+from scenegraph.cache import CacheError, build_cache, open_cache
+from scenegraph.config import GraphConfig
+from scenegraph.verify import verify_caches
+from sg_checks import assert_graphs_equal
+from sg_scenes import random_scenario
+from womd_io.codec import encode_scenario
+from womd_io.errors import ExitCode, run_cli
+from womd_io.tfrecord import write_records
+
+CFG = GraphConfig(radius=8.0, strategy="OF")
+SHARDS = ("a.tfrecord.parquet", "b.tfrecord.parquet")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A womd_io Parquet dataset of two shards (3 + 2 random scenes)."""
+    from womd_io.convert import convert
+
+    d = tmp_path_factory.mktemp("remote_src")
+    scenes = [random_scenario(s, num_lanes=15, num_agents=10) for s in range(5)]
+    write_records(d / "a.tfrecord", [encode_scenario(s) for s in scenes[:3]])
+    write_records(d / "b.tfrecord", [encode_scenario(s) for s in scenes[3:]])
+    assert convert([d / "a.tfrecord", d / "b.tfrecord"], d / "pq", progress=False).exit_code == 0
+    return d / "pq"
+
+
+@pytest.fixture(scope="module")
+def local_cache(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_cache(dataset, tmp_path_factory.mktemp("remote_ref") / "graphs", CFG)
+
+
+def arrow_bytes(cache: str | Path) -> dict[str, bytes]:
+    """``{shard file: bytes}`` of a cache directory, local or a URL."""
+    fs, base = fsspec.core.url_to_fs(str(cache))
+    return {
+        p.rsplit("/", 1)[-1]: fs.cat_file(p)
+        for p in sorted(fs.ls(base, detail=False))
+        if p.endswith(".arrow")
+    }
+
+
+def copy_to_memory(local: Path, url: str) -> None:
+    fs = fsspec.filesystem("memory")
+    for f in sorted(local.rglob("*")):
+        if f.is_file():
+            fs.pipe_file(f"{url}/{f.relative_to(local).as_posix()}", f.read_bytes())
+
+
+@pytest.fixture
+def memory_root() -> Iterator[str]:
+    root = f"memory://sg-test-{uuid.uuid4().hex}"
+    yield root
+    fs = fsspec.filesystem("memory")
+    if fs.exists(root[len("memory://") :]):
+        fs.rm(root[len("memory://") :], recursive=True)
+
+
+def cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    from scenegraph.cli import app
+
+    with pytest.raises(SystemExit) as info:
+        run_cli(app, args)
+    out = capsys.readouterr()
+    return int(info.value.code or 0), out.out, out.err
+
+
+def test_memory_source_and_cache_match_local(
+    dataset: Path, local_cache: Path, memory_root: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    copy_to_memory(dataset, f"{memory_root}/pq")
+    done: list[tuple[int, int]] = []
+    cache = build_cache(
+        f"{memory_root}/pq", f"{memory_root}/graphs", CFG, workers=2, progress=lambda *a: done.append(a)
+    )  # fmt: skip
+    assert cache == f"{memory_root}/graphs/{CFG.config_hash()[:16]}"
+    assert done == [(1, 2), (2, 2)]  # memory:// runs in this process, one shard after another
+    assert arrow_bytes(cache) == arrow_bytes(local_cache)
+    remote, ref = open_cache(f"{memory_root}/graphs", CFG, verify=True), open_cache(local_cache)
+    assert remote.scenario_ids == ref.scenario_ids and len(remote) == 5
+    for i in range(len(ref)):
+        assert_graphs_equal(remote[i], ref[i])
+    side = json.loads(fsspec.filesystem("memory").cat_file(f"{cache}/shard-00000.json"))
+    files = side["source"]["files"]
+    assert set(files["scenarios/a.tfrecord.parquet"]) == {"bytes", "version", "crc32c"}
+    report = verify_caches(f"{memory_root}/graphs")
+    assert report.ok and report.shards == 2 and report.scenes == 5, report.problems
+    # a rerun reuses every shard; a shard that lost bytes on the store is caught and rebuilt
+    done.clear()
+    build_cache(
+        f"{memory_root}/pq", f"{memory_root}/graphs", CFG, progress=lambda *a: done.append(a)
+    )
+    assert done == []
+    fs = fsspec.filesystem("memory")
+    fs.pipe_file(f"{cache}/shard-00001.arrow", fs.cat_file(f"{cache}/shard-00001.arrow")[:-9])
+    assert not verify_caches(f"{memory_root}/graphs").ok
+    with pytest.raises(CacheError, match="shard-00001.arrow"):
+        open_cache(cache)
+    build_cache(
+        f"{memory_root}/pq", f"{memory_root}/graphs", CFG, progress=lambda *a: done.append(a)
+    )
+    assert done == [(1, 1)] and arrow_bytes(cache) == arrow_bytes(local_cache)
+    # the command line: build and verify on URLs
+    args = ["build", f"{memory_root}/pq", "--out", f"{memory_root}/cli", "--radius", "8"]
+    code, out, err = cli([*args, "--strategy", "OF", "--no-progress"], capsys)
+    assert code == 0 and "5 scenes" in out, err
+    code, out, err = cli(["verify", f"{memory_root}/cli"], capsys)
+    assert code == 0 and "2 shard(s), 5 scenes" in out and "all intact" in out, err
+
+
+def test_file_urls_take_the_local_path(dataset: Path, local_cache: Path, tmp_path: Path) -> None:
+    cache = build_cache(f"file://{dataset}", f"file://{tmp_path}/graphs", CFG)
+    assert cache == tmp_path / "graphs" / CFG.config_hash()[:16]  # a Path: the local code
+    assert arrow_bytes(cache) == arrow_bytes(local_cache)
+    manifest = json.loads((cache / "manifest.json").read_text())
+    assert manifest["source_input"] == str(dataset)  # the same identity as the plain path
+    assert len(open_cache(f"file://{tmp_path}/graphs")) == 5
+    assert verify_caches(f"file://{tmp_path}/graphs").ok
+
+
+class _CountingHandler(http.server.SimpleHTTPRequestHandler):
+    gets: collections.Counter[str] = collections.Counter()
+
+    def do_GET(self) -> None:
+        self.gets[self.path] += 1
+        super().do_GET()
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def http_root(dataset: Path) -> Iterator[str]:
+    """An HTTP server on 127.0.0.1 serving the dataset's folder (no range requests)."""
+    handler = functools.partial(_CountingHandler, directory=str(dataset.parent))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+
+
+def test_http_source_streams_each_file_once(
+    http_root: str, local_cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _CountingHandler.gets.clear()
+    cache = build_cache(f"{http_root}/pq", tmp_path / "graphs", CFG)
+    assert arrow_bytes(cache) == arrow_bytes(local_cache)
+    tables = {p: n for p, n in _CountingHandler.gets.items() if p.endswith(".parquet")}
+    assert len(tables) == 8 and set(tables.values()) == {1}, tables  # 2 shards x 4 tables
+    _CountingHandler.gets.clear()
+    code, out, err = cli(["build", f"{http_root}/pq", "--out", str(tmp_path / "graphs"),
+                          "--radius", "8", "--strategy", "OF", "--no-progress"], capsys)  # fmt: skip
+    assert code == 0 and "5 scenes" in out, err
+    # the rerun reused both shards and the open checked the sources: no table was read again
+    assert not [p for p in _CountingHandler.gets if p.endswith(".parquet")]
+    assert open_cache(tmp_path / "graphs").manifest["source_input"] == f"{http_root}/pq"
+
+
+# ------------------------------------------------------------------------------- faults
+def _as_if_missing(monkeypatch: pytest.MonkeyPatch, package: str, protocol: str) -> None:
+    """Make ``package`` unimportable and forget fsspec's class for ``protocol``."""
+    monkeypatch.setitem(sys.modules, package, None)
+    registry = importlib.import_module("fsspec.registry")
+    monkeypatch.delitem(registry._registry, protocol, raising=False)
+
+
+@pytest.mark.parametrize(
+    ("url", "package", "extra"),
+    [("gs://womd/pq", "gcsfs", "gcs"), ("s3://womd/training.tfrecord-00000", "s3fs", "s3")],
+)
+def test_missing_extra_is_one_line(
+    url: str, package: str, extra: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    _as_if_missing(monkeypatch, package, url.split(":", 1)[0])
+    for args in (["build", url, "--out", str(tmp_path)], ["verify", url]):
+        code, _, err = cli(args, capsys)
+        assert code == ExitCode.INPUT and err.count("\n") == 1, err
+        assert err.startswith(f"error: {url}") and f"needs {package}" in err
+        assert f"womd-io[{extra}]" in err
+    code, _, err = cli(["build", str(tmp_path), "--out", f"{url}-graphs"], capsys)
+    assert code == ExitCode.INPUT and f"needs {package}" in err and err.count("\n") == 1
+
+
+class _Refusing(http.server.BaseHTTPRequestHandler):
+    """An S3 endpoint that refuses every request (as a bucket does anonymous access)."""
+
+    def _deny(self) -> None:
+        body = b"<Error><Code>AccessDenied</Code><Message>Access Denied</Message></Error>"
+        self.send_response(403)
+        self.send_header("Content-Type", "application/xml")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    do_GET = do_HEAD = do_PUT = do_POST = _deny
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+
+@pytest.fixture
+def s3_endpoint(monkeypatch: pytest.MonkeyPatch) -> Iterator[Callable[[bool], None]]:
+    """An S3 endpoint on 127.0.0.1 and an environment with no AWS credentials; the callable
+    picks anonymous access (refused by the endpoint) or signed access (no credentials)."""
+    if importlib.util.find_spec("s3fs") is None:
+        pytest.skip("s3fs is in the dev group; install it with uv sync")
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Refusing)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    endpoint = f"http://127.0.0.1:{server.server_address[1]}"
+    for key in [k for k in list(__import__("os").environ) if k.startswith("AWS_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", "/nonexistent")
+    monkeypatch.setenv("AWS_CONFIG_FILE", "/nonexistent")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")  # no 169.254.169.254 probe
+
+    def use(anon: bool) -> None:
+        conf = {"anon": anon, "client_kwargs": {"endpoint_url": endpoint}}
+        monkeypatch.setitem(fsspec.config.conf, "s3", conf)
+        fsspec.filesystem("s3").clear_instance_cache()
+
+    yield use
+    server.shutdown()
+    server.server_close()
+
+
+@pytest.mark.parametrize("anon", [False, True], ids=["no-credentials", "anonymous-refused"])
+def test_missing_or_refused_credentials_name_the_shard(
+    anon: bool, s3_endpoint: Callable[[bool], None], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    s3_endpoint(anon)
+    shard = "s3://womd/training/training.tfrecord-00000-of-01000"
+    code, _, err = cli(["build", shard, "--out", str(tmp_path / "graphs")], capsys)
+    assert code == ExitCode.INPUT and err.count("\n") == 1, err
+    assert err.startswith(f"error: {shard}: cannot read: ")
+    assert "credentials missing or refused: set AWS_ACCESS_KEY_ID" in err
+    assert ("Unable to locate credentials" in err) != anon  # botocore's words for no keys
+    # convert: the same line, as the shard's failure
+    from womd_io.cli import app as womd_app
+
+    with pytest.raises(SystemExit) as info:
+        run_cli(womd_app, ["convert", shard, "--out", str(tmp_path / "pq"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert info.value.code == ExitCode.INPUT and shard in err
+    assert "credentials missing or refused" in err
+
+
+@pytest.mark.parametrize("where", ["local", "memory"])
+def test_source_shard_deleted_mid_run(
+    where: str, dataset: Path, local_cache: Path, tmp_path: Path, memory_root: str,
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """The second shard's tracks table disappears after the build listed the sources: one
+    line naming the shard, no complete-looking cache; restored, a rerun finishes identical."""
+    if where == "local":
+        src: str = str(tmp_path / "pq")
+        __import__("shutil").copytree(dataset, src)
+        out: str = str(tmp_path / "graphs")
+    else:
+        src, out = f"{memory_root}/pq", f"{memory_root}/graphs"
+        copy_to_memory(dataset, src)
+    fs, base = fsspec.core.url_to_fs(src)
+    victim = f"{base}/tracks/b.tfrecord.parquet"
+    kept = fs.cat_file(victim)
+    cb = importlib.import_module("scenegraph.cache_build")
+    real = cb.build_job
+
+    def delete_before_b(job: Any, progress: Any) -> Any:
+        if job[1].name == SHARDS[1]:
+            fs.rm_file(victim)
+        return real(job, progress)
+
+    monkeypatch.setattr(cb, "build_job", delete_before_b)
+    code, out_text, err = cli(["build", src, "--out", out, "--radius", "8", "--strategy", "OF",
+                               "--no-progress"], capsys)  # fmt: skip
+    assert code == ExitCode.INPUT and err.count("\n") == 1, err
+    assert f"source shard {SHARDS[1]}" in err and "rerun `scenegraph build`" in err
+    assert "tracks/b.tfrecord.parquet" in err or "scenarios/b.tfrecord.parquet" in err
+    with pytest.raises(CacheError, match=r"incomplete, shard shard-00001.arrow \(source b"):
+        open_cache(out, CFG)
+    monkeypatch.undo()
+    fs.pipe_file(victim, kept)
+    cache = build_cache(src, out, CFG)
+    assert arrow_bytes(cache) == arrow_bytes(local_cache) and len(open_cache(cache)) == 5
