@@ -42,3 +42,18 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
+
+
+def processes_naming(text: str) -> list[int]:
+    """Pids of live processes whose command line contains ``text`` (a Ray session's folder)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if text.encode() in cmd and alive(int(d.name)):
+            pids.append(int(d.name))
+    return pids

@@ -20,44 +20,13 @@ from typing import Any
 import fsspec
 import pytest
 from scenegraph.cache import CacheError, build_cache, open_cache
-from scenegraph.config import GraphConfig
 from scenegraph.verify import verify_caches
+from sg_build import BUILD_CFG, arrow_bytes
 from sg_checks import assert_graphs_equal
-from sg_scenes import random_scenario
-from womd_io.codec import encode_scenario
 from womd_io.errors import ExitCode, run_cli
-from womd_io.tfrecord import write_records
 
-CFG = GraphConfig(radius=8.0, strategy="OF")
+CFG = BUILD_CFG
 SHARDS = ("a.tfrecord.parquet", "b.tfrecord.parquet")
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A womd_io Parquet dataset of two shards (3 + 2 random scenes)."""
-    from womd_io.convert import convert
-
-    d = tmp_path_factory.mktemp("remote_src")
-    scenes = [random_scenario(s, num_lanes=15, num_agents=10) for s in range(5)]
-    write_records(d / "a.tfrecord", [encode_scenario(s) for s in scenes[:3]])
-    write_records(d / "b.tfrecord", [encode_scenario(s) for s in scenes[3:]])
-    assert convert([d / "a.tfrecord", d / "b.tfrecord"], d / "pq", progress=False).exit_code == 0
-    return d / "pq"
-
-
-@pytest.fixture(scope="module")
-def local_cache(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_cache(dataset, tmp_path_factory.mktemp("remote_ref") / "graphs", CFG)
-
-
-def arrow_bytes(cache: str | Path) -> dict[str, bytes]:
-    """``{shard file: bytes}`` of a cache directory, local or a URL."""
-    fs, base = fsspec.core.url_to_fs(str(cache))
-    return {
-        p.rsplit("/", 1)[-1]: fs.cat_file(p)
-        for p in sorted(fs.ls(base, detail=False))
-        if p.endswith(".arrow")
-    }
 
 
 def copy_to_memory(local: Path, url: str) -> None:

@@ -13,8 +13,10 @@ import socket
 import sys
 import threading
 import uuid
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import fsspec
 import pytest
@@ -22,8 +24,9 @@ from typer.testing import CliRunner
 from womd_helpers import assert_scenarios_equal
 from womd_io import convert, read_scenarios, read_tfrecord_scenarios
 from womd_io.cli import app
+from womd_io.convert import load_manifest
 from womd_io.errors import ExitCode, InputError, run_cli
-from womd_io.reader import dataset_shards
+from womd_io.reader import PartialDatasetWarning, dataset_shards, usable_shards
 from womd_io.shards import TABLE_NAMES, verify_dataset
 from womd_io.storage import filesystem, location
 from womd_io.tfrecord import write_records
@@ -228,10 +231,18 @@ def test_unreachable_url_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     ("url", "package", "extra"), [("gs://b/x.tfrecord", "gcsfs", "gcs"), ("s3://b/x", "s3fs", "s3")]
 )
 def test_missing_protocol_package_names_the_extra(
-    url: str, package: str, extra: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    url: str,
+    package: str,
+    extra: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    if importlib.util.find_spec(package) is not None:
-        pytest.skip(f"{package} is installed here; the message is for its absence")
+    # as if the package were not installed (s3fs is, in the dev group): unimportable, and
+    # fsspec's class for the protocol forgotten
+    monkeypatch.setitem(sys.modules, package, None)
+    registry = importlib.import_module("fsspec.registry")
+    monkeypatch.delitem(registry._registry, url.split(":", 1)[0], raising=False)
     with pytest.raises(InputError, match=rf"womd-io\[{extra}\]"):
         filesystem(url)
     code, err = _cli(["info", url], capsys)
@@ -296,3 +307,44 @@ def test_engine_options_and_missing_ray(
         import_ray()
     code, err = _cli([*base, "--engine", "ray", "--no-progress"], capsys)
     assert code == ExitCode.INPUT and "womd-io[ray]" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("where", ["local", "memory"])
+def test_source_deleted_mid_run_is_one_line_and_a_rerun_completes(
+    where: str, local_shards: Path, local_out: Path, tmp_path: Path, memory_root: str,
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """The second source disappears after the run listed it: its shard fails with one line
+    naming it, the dataset does not serve it, and with the file back a rerun completes."""
+    conv = importlib.import_module("womd_io.convert")
+    base = str(tmp_path / "src") if where == "local" else f"{memory_root}/src"
+    fs, root = fsspec.core.url_to_fs(base)
+    fs.makedirs(root, exist_ok=True)
+    for s in SHARDS:
+        fs.pipe_file(f"{root}/{s}", (local_shards / s).read_bytes())
+    srcs = [f"{base}/{s}" for s in SHARDS]
+    out = str(tmp_path / "pq") if where == "local" else f"{memory_root}/pq"
+    real = conv.convert_job
+
+    def delete_second(job: Any, progress: Any) -> Any:
+        if job[2] == SHARDS[1]:
+            fs.rm_file(f"{root}/{SHARDS[1]}")
+        return real(job, progress)
+
+    monkeypatch.setattr(conv, "convert_job", delete_second)
+    code, err = _cli(["convert", *srcs, "--out", out, "--no-progress"], capsys)
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert code == ExitCode.INPUT and len(lines) == 1, err
+    assert lines[0].startswith(f"error: {srcs[1]}: cannot read: ")
+    assert lines[0].endswith("; restore it and rerun (shards already converted are kept)")
+    # the shard of the missing source is never served (a local run writes nothing for it, a
+    # remote one a sidecar saying failed), and the run stopped there (on_error=fail)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PartialDatasetWarning)
+        assert [s.name for s in usable_shards(out, allow_partial=True)] == [SHARDS[0]]
+    assert load_manifest(out)["shards"].get(SHARDS[1], {"status": "failed"})["status"] == "failed"
+    monkeypatch.undo()
+    fs.pipe_file(f"{root}/{SHARDS[1]}", (local_shards / SHARDS[1]).read_bytes())
+    code, _ = _cli(["convert", *srcs, "--out", out, "--no-progress"], capsys)
+    assert code == 0
+    assert_same_tables(out, local_out)

@@ -7,6 +7,8 @@ The console entry point is :func:`main`: errors are one line with the exit code 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 from scenegraph.config import PRESETS, GraphConfig
@@ -76,7 +78,7 @@ def build_cmd(
     written.
     """
     from womd_io.engine import EngineKind
-    from womd_io.storage import join
+    from womd_io.storage import join, location
 
     from scenegraph.cache import OnError, build_cache, open_cache, read_manifest
 
@@ -90,6 +92,9 @@ def build_cmd(
         raise typer.BadParameter(f"--shard-index {shard_index} must be < --num-shards {num_shards}")
     if on_error not in {m.value for m in OnError}:
         raise typer.BadParameter(f"--on-error must be fail or skip, got {on_error!r}")
+    src = location(parquet_dir)
+    if isinstance(src, Path) and not src.exists():
+        raise typer.BadParameter(f"{src} does not exist", param_hint="PARQUET_DIR")
     if engine not in {k.value for k in EngineKind}:
         raise typer.BadParameter(f"--engine must be local or ray, got {engine!r}")
     if ray_address is not None and engine != EngineKind.RAY:
@@ -130,7 +135,9 @@ def build_cmd(
 )
 def verify_cmd(
     cache: str = typer.Argument(
-        ..., metavar="CACHE", help="graph cache directory, or the root holding several (a path or a URL)"
+        ...,
+        metavar="CACHE",
+        help="graph cache directory, or the root holding several (a path or a URL)",
     ),
 ) -> None:
     """Check every byte (CRC-32C) and every scene (structure) of the graph cache(s) at CACHE.

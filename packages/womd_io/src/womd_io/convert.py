@@ -342,6 +342,8 @@ def _convert_shard_local(
             if isinstance(exc, InputError)
             else f"{src}: cannot read: {exc.strerror or exc}"
         )
+        if isinstance(exc, FileNotFoundError):  # e.g. deleted after the run listed it
+            res.error += "; restore it and rerun (shards already converted are kept)"
         res.seconds = time.perf_counter() - t0
         return res
     final = {t: Path(table_path(out, t, name)) for t in TABLE_NAMES}
