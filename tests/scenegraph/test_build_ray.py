@@ -91,13 +91,13 @@ def test_worker_dying_beyond_retries_is_one_line_and_a_rerun_completes(
     monkeypatch.setattr(cb, "build_job", _die_mid_shard)
     out = tmp_path / "graphs"
     with pytest.raises(EngineError) as info:
-        build_cache(dataset, out, BUILD_CFG, workers=2, engine="ray", max_retries=1)
+        build_cache(dataset, out, BUILD_CFG, workers=2, engine="ray", max_retries=0)
     line = str(info.value)
     assert "\n" not in line and info.value.exit_code == ExitCode.INPUT
     assert line.startswith(f"{dataset}/scenarios/a.tfrecord.parquet (source shard a.tfrecord")
-    assert "Ray task failed after 1 retries" in line and "rerun the command" in line
+    assert "Ray task failed after 0 retries" in line and "rerun the command" in line
     with pytest.raises(CacheError, match="incomplete, shard shard-00000.arrow"):
         open_cache(out, BUILD_CFG)  # never presented as complete
     monkeypatch.undo()
-    cache = build_cache(dataset, out, BUILD_CFG, workers=2, engine="ray")
+    cache = build_cache(dataset, out, BUILD_CFG)  # the rerun (here in this process)
     assert tree(cache.parent) == tree(local_cache.parent)

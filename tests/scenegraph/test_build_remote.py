@@ -23,7 +23,7 @@ from scenegraph.cache import CacheError, build_cache, open_cache
 from scenegraph.verify import verify_caches
 from sg_build import BUILD_CFG, arrow_bytes
 from sg_checks import assert_graphs_equal
-from womd_io.errors import ExitCode, run_cli
+from womd_io.errors import ExitCode, OutputError, run_cli
 
 CFG = BUILD_CFG
 SHARDS = ("a.tfrecord.parquet", "b.tfrecord.parquet")
@@ -274,3 +274,31 @@ def test_source_shard_deleted_mid_run(
     fs.pipe_file(victim, kept)
     cache = build_cache(src, out, CFG)
     assert arrow_bytes(cache) == arrow_bytes(local_cache) and len(open_cache(cache)) == 5
+
+
+def test_failed_upload_never_serves_a_mix(
+    dataset: Path, local_cache: Path, memory_root: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A remote shard is committed by its sidecar, uploaded last, after the old one is gone:
+    an upload that dies in between leaves a shard that readers refuse; a rerun completes it."""
+    out = f"{memory_root}/graphs"
+    cache = build_cache(dataset, out, CFG)
+    fs = fsspec.filesystem("memory")
+    arrow = f"{cache}/shard-00000.arrow"
+    fs.pipe_file(arrow, fs.cat_file(arrow)[:-5])  # damaged on the store: the rerun redoes it
+    stage = importlib.import_module("scenegraph.cache_stage")
+    real_put = stage.put_file
+
+    def put_fails_on_arrow(local: Path, dest: Any) -> None:
+        if str(dest).endswith(".arrow"):
+            raise OutputError(f"{dest}: cannot write: connection reset")
+        real_put(local, dest)
+
+    monkeypatch.setattr(stage, "put_file", put_fails_on_arrow)
+    with pytest.raises(OutputError, match="shard-00000.arrow: cannot write: connection reset"):
+        build_cache(dataset, out, CFG)
+    with pytest.raises(CacheError, match="incomplete, shard shard-00000.arrow"):
+        open_cache(out, CFG)
+    monkeypatch.undo()
+    build_cache(dataset, out, CFG)
+    assert arrow_bytes(cache) == arrow_bytes(local_cache) and len(open_cache(out, CFG)) == 5

@@ -325,7 +325,7 @@ def same_files(recorded: dict[str, Any], root: Location) -> str | None:
 
 # ---------------------------------------------------------------------------- writing
 @contextmanager
-def _writing(path: Path) -> Iterator[None]:
+def _writing(path: Location) -> Iterator[None]:
     """Turn a failed write (permissions, disk full, a file in the way) into one line naming it."""
     try:
         yield
@@ -454,7 +454,7 @@ def build_one_shard(
         with stage_dir("scenegraph-shard-") as stage:
             arrow = stage / name_of(dest)
             side = _build_into(local, fp, arrow, cfg, mode, progress)
-            with _writing(Path(str(dest))):
+            with _writing(dest):
                 publish_shard(arrow, arrow.with_suffix(".json"), dest)
             return side
 
@@ -577,7 +577,7 @@ def refresh_manifest(cache: Location, header: dict[str, Any]) -> dict[str, Any]:
     path = join(cache, MANIFEST)
     view = manifest_view(cache, header)
     for _ in range(100):
-        with _writing(Path(str(path))):
+        with _writing(path):
             write_sealed(path, view)
         again = manifest_view(cache, header)
         if again == view:
@@ -686,7 +686,7 @@ def build_cache(
     _check_out(out)  # before the sources are listed: an unusable --out fails fast
     root, sources = discover_sources(parquet_dir, allow_partial)
     cache = cache_dir_for(out, cfg)
-    with _writing(Path(str(cache))):
+    with _writing(cache):
         make_dirs(cache)
     _remove_dead_temps(cache)
     header = _header(cfg, parquet_dir, root, sources)
