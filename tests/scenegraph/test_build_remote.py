@@ -302,3 +302,21 @@ def test_failed_upload_never_serves_a_mix(
     monkeypatch.undo()
     build_cache(dataset, out, CFG)
     assert arrow_bytes(cache) == arrow_bytes(local_cache) and len(open_cache(out, CFG)) == 5
+
+
+def test_stats_and_draw_lookup_read_remote_sources(
+    dataset: Path, http_root: str, memory_root: str, tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    from scenegraph.inspect_commands import find_scenario, iter_source
+
+    ids = [s.scenario_id for s in iter_source(dataset)]
+    copy_to_memory(dataset, f"{memory_root}/pq")
+    assert [s.scenario_id for s in iter_source(f"{memory_root}/pq")] == ids
+    assert [s.scenario_id for s in iter_source(f"{http_root}/pq")] == ids
+    assert find_scenario(f"{http_root}/pq", ids[3]).scenario_id == ids[3]
+    code, _, err = cli(["stats", f"{memory_root}/pq", "--radius", "8", "--strategy", "OF",
+                        "--scenes", "1", "--no-equal-reach", "--no-dense", "--json",
+                        str(tmp_path / "s.json")], capsys)  # fmt: skip
+    assert code == 0, err
+    assert json.loads((tmp_path / "s.json").read_text())["scenes"] == 1

@@ -3,7 +3,8 @@
 :func:`register` adds both commands to the package's typer app (``scenegraph.cli``). SRC is
 what ``womd-io convert`` writes (a Parquet dataset directory or one Parquet file), a TFRecord
 file of ``Scenario`` protos (plain or gzip), or a directory of TFRecord shards (what
-``womd-io synth`` writes).
+``womd-io synth`` writes); a local path or an fsspec URL (``gs://``, ``s3://``, ``https://``,
+``memory://``; the sources of ``scenegraph build``, read in a stream).
 """
 
 from __future__ import annotations
@@ -47,7 +48,13 @@ def iter_source(src: str | Path) -> Iterator[Scenario]:
     Raises ``FileNotFoundError`` for a missing path and ``ValueError`` for a directory that
     holds neither Parquet tables nor TFRecord files.
     """
-    p = Path(src)
+    from womd_io.storage import location
+
+    where = location(src)
+    if not isinstance(where, Path):
+        yield from _iter_remote(where)
+        return
+    p = where
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such file or directory")
     if p.is_dir():
@@ -71,6 +78,14 @@ def iter_source(src: str | Path) -> Iterator[Scenario]:
         yield from womd_io.read_scenarios(p)
         return
     yield from _read_tfrecord(p)
+
+
+def _iter_remote(url: str) -> Iterator[Scenario]:
+    """Scenarios of a remote SRC: what ``scenegraph build`` accepts as a URL, in its order."""
+    from scenegraph.cache_build import discover_sources
+
+    for source in discover_sources(url)[1]:
+        yield from source.read()
 
 
 def find_scenario(src: str | Path, scenario_id: str) -> Scenario:
@@ -147,7 +162,12 @@ def _base_config(max_lane_length: float | None) -> GraphConfig:
 
 
 def stats_command(
-    src: Annotated[Path, typer.Argument(help="Parquet dataset dir/file or TFRecord file/dir.")],
+    src: Annotated[
+        str,
+        typer.Argument(
+            metavar="SRC", help="Parquet dataset dir/file or TFRecord file/dir (a path or a URL)."
+        ),
+    ],
     radius: Annotated[str, typer.Option(help="A2L radii in m, comma separated.")] = "5,10,30,50",
     strategy: Annotated[
         str,
@@ -256,7 +276,12 @@ def stats_command(
 
 
 def draw_command(
-    src: Annotated[Path, typer.Argument(help="Parquet dataset dir/file or TFRecord file/dir.")],
+    src: Annotated[
+        str,
+        typer.Argument(
+            metavar="SRC", help="Parquet dataset dir/file or TFRecord file/dir (a path or a URL)."
+        ),
+    ],
     scene: Annotated[str, typer.Option(help="Scenario id to draw.")],
     out: Annotated[Path, typer.Option(help="Output PNG.")],
     agent: Annotated[
