@@ -31,6 +31,7 @@ from womd_io.integrity import IntegrityError, check_file, crc32c_file, remove_de
 from womd_io.storage import (
     Location,
     canonical,
+    exists,
     glob,
     has_magic,
     is_dir,
@@ -123,8 +124,8 @@ class Source:
         except OSError as exc:
             raise InputError(f"{self.shown}: cannot read ({_gone(exc)})") from exc
         except IntegrityError as exc:
-            if "missing" not in str(exc):
-                raise
+            if all(exists(f) for f in self.files):
+                raise  # damage, not a file gone
             raise InputError(
                 f"{self.shown}: source shard {self.name} is no longer usable (deleted or "
                 f"reconverted while the build ran: {exc}); rerun `scenegraph build`"
