@@ -19,7 +19,7 @@ from scenegraph.cache_build import BuildJob
 from scenegraph.cache_build import build_job as real_build_job
 from sg_build import BUILD_CFG, tree
 from womd_io.engine import EngineError, import_ray
-from womd_io.errors import ExitCode, run_cli
+from womd_io.errors import ExitCode, InputError, run_cli
 
 pytestmark = pytest.mark.slow
 pytest.importorskip("ray", reason="Ray is in the dev group; install it with uv sync")
@@ -52,6 +52,8 @@ def test_ray_build_gives_the_local_bytes_with_progress(
     assert "5 scenes" in out.out
     assert "graph shards (5 scenes)" in out.err and "100%" in out.err  # the bar on stderr
     assert tree(tmp_path / "graphs") == tree(local_cache.parent)  # every file, no temps
+    with pytest.raises(InputError, match="memory:// exists in this process only"):
+        build_cache("memory://sg-ray/pq", tmp_path / "m", BUILD_CFG, engine="ray")
 
 
 def _die_mid_shard(job: BuildJob, progress: Any) -> Any:

@@ -320,3 +320,20 @@ def test_stats_and_draw_lookup_read_remote_sources(
                         str(tmp_path / "s.json")], capsys)  # fmt: skip
     assert code == 0, err
     assert json.loads((tmp_path / "s.json").read_text())["scenes"] == 1
+
+
+def test_engine_options_and_missing_ray(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    base = ["build", str(dataset), "--out", str(tmp_path / "graphs")]
+    code, _, err = cli([*base, "--engine", "spark"], capsys)
+    assert code == ExitCode.USAGE_OR_PARTIAL and "--engine must be local or ray" in err
+    code, _, err = cli([*base, "--ray-address", "auto"], capsys)
+    assert code == ExitCode.USAGE_OR_PARTIAL and "--ray-address needs --engine ray" in err
+    code, _, err = cli(["build", str(tmp_path / "nothing"), "--out", str(tmp_path)], capsys)
+    assert code == ExitCode.USAGE_OR_PARTIAL and "does not exist" in err
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
+    code, _, err = cli([*base, "--engine", "ray", "--no-progress"], capsys)
+    assert code == ExitCode.INPUT and err.count("\n") == 1 and "womd-io[ray]" in err
+    assert not (tmp_path / "graphs").exists()  # refused before any work
