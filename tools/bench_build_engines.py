@@ -124,17 +124,21 @@ def main() -> None:
 
     ray = import_ray()
     t0 = time.perf_counter()
-    ray.init(num_cpus=args.workers, include_dashboard=False, configure_logging=False)
-    result["ray_init_s"] = round(time.perf_counter() - t0, 3)
     try:
-        timed(
-            f"ray_local_{args.workers}_cpus",
-            lambda: build_cache(
-                pq, tmp / f"o{next(fresh)}", cfg, workers=args.workers, engine="ray"
-            ),
-        )
-    finally:
-        ray.shutdown()
+        ray.init(num_cpus=args.workers, include_dashboard=False, configure_logging=False)
+    except Exception as exc:  # a loaded machine: the raylet may miss Ray's 30 s start limit
+        result["ray_error"] = " ".join(str(exc).split())[:200]
+    else:
+        result["ray_init_s"] = round(time.perf_counter() - t0, 3)
+        try:
+            timed(
+                f"ray_local_{args.workers}_cpus",
+                lambda: build_cache(
+                    pq, tmp / f"o{next(fresh)}", cfg, workers=args.workers, engine="ray"
+                ),
+            )
+        finally:
+            ray.shutdown()
     result["same_bytes_as_local"] = checked
     print(json.dumps(result, indent=1))
 

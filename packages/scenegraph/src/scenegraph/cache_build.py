@@ -7,7 +7,13 @@ names the same schema version, config hash, source fingerprint and the Arrow fil
 CRC-32C. The manifest is a view derived from the sidecars: every job writes the same bytes for
 the same state, and rewrites it until it matches what is on disk, so concurrent jobs cannot
 clobber each other. Start-up cleanup removes only temps of dead writers (same host, pid gone)
-or expired ones (``womd_io.integrity.remove_dead_temps``).
+or expired ones (``womd_io.integrity.remove_dead_temps``), and so does the end of a run (a
+worker killed mid-shard, whose job the engine reran).
+
+Sources and outputs may be fsspec URLs (``womd_io.storage``): remote source shards are
+downloaded once and remote shards uploaded with their sidecar last (``scenegraph.cache_stage``).
+Shards run on ``womd_io.engine`` (``local``: this process or a process pool; ``ray``: one Ray
+task per shard), one :data:`BuildJob` each.
 """
 
 from __future__ import annotations

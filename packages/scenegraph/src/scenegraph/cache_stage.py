@@ -30,10 +30,9 @@ from womd_io.errors import InputError, UserError
 from womd_io.integrity import Crc32c
 from womd_io.storage import (
     Location,
-    is_remote,
     join,
-    name_of,
     open_read,
+    parent_of,
     put_file,
     read_bytes,
     remove,
@@ -122,9 +121,7 @@ def stage_dir(prefix: str) -> Iterator[Path]:
 
 def publish_shard(staged_arrow: Path, staged_sidecar: Path, dest_arrow: Location) -> None:
     """Upload a staged cache shard: old sidecar removed, Arrow file, then the sidecar (commit)."""
-    assert is_remote(dest_arrow), dest_arrow
-    dest_sidecar = join(str(dest_arrow).rsplit("/", 1)[0], staged_sidecar.name)
-    remove(dest_sidecar)
+    dest_sidecar = join(parent_of(dest_arrow), staged_sidecar.name)
+    remove(dest_sidecar)  # readers must not pair the old sidecar with the new Arrow file
     put_file(staged_arrow, dest_arrow)
     put_file(staged_sidecar, dest_sidecar)
-    assert name_of(dest_sidecar) == staged_sidecar.name
