@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import os
 import signal
 import subprocess
@@ -89,6 +90,42 @@ def test_read_back_round_trip(converted: Path, sample_payload: bytes) -> None:
     assert scenario_to_proto(scns[0]) == scenario_pb2.Scenario.FromString(sample_payload)
     one_file = next((converted / "tracks").glob("*.parquet"))
     assert len(list(read_scenarios(one_file))) == 1
+
+
+def test_writer_settings_lz4_and_byte_stream_split(converted: Path) -> None:
+    """Every column chunk is LZ4 (LZ4_RAW); exactly the float columns are byte-stream split."""
+    for t in TABLE_NAMES:
+        md = pq.ParquetFile(next((converted / t).glob("*.parquet"))).metadata
+        rg = md.row_group(0)
+        for k in range(rg.num_columns):
+            col = rg.column(k)
+            assert col.compression == "LZ4", (t, col.path_in_schema)
+            is_float = col.physical_type in ("FLOAT", "DOUBLE")
+            assert ("BYTE_STREAM_SPLIT" in col.encodings) == is_float, (t, col.path_in_schema)
+
+
+def test_datasets_written_with_zstd_still_read_the_same(
+    tmp_path: Path, womd_sample_path: Path, converted: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Datasets converted before the writer moved to LZ4 + byte stream split (zstd level 1,
+    plain floats; same schema version) read back field by field as the new ones do."""
+    conv = importlib.import_module("womd_io.convert")  # the package's `convert` is the function
+    old = {"compression": "zstd", "compression_level": 1, "write_statistics": ["scenario_id"],
+           "write_page_checksum": True}  # fmt: skip
+    monkeypatch.setattr(conv, "_PARQUET_OPTS", old)
+    monkeypatch.setattr(conv, "_float_columns", lambda schema: [])
+    report = convert([womd_sample_path], tmp_path / "old", progress=False)
+    assert report.exit_code == 0
+    col = pq.ParquetFile(next((tmp_path / "old" / "tracks").glob("*.parquet"))).metadata
+    assert col.row_group(0).column(9).compression == "ZSTD"
+    assert "BYTE_STREAM_SPLIT" not in col.row_group(0).column(9).encodings
+    (old_scn,) = read_scenarios(tmp_path / "old")
+    (new_scn,) = read_scenarios(converted)
+    assert_scenarios_equal(old_scn, new_scn)
+    for t in TABLE_NAMES:
+        a = pl.read_parquet(next((tmp_path / "old" / t).glob("*.parquet")))
+        b = pl.read_parquet(next((converted / t).glob("*.parquet")))
+        assert a.equals(b), t
 
 
 def test_manifest(converted: Path, womd_sample_path: Path) -> None:

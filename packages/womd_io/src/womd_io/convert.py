@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from womd_io.atomic import atomic_path
@@ -84,19 +85,48 @@ __all__ = [
     "convert_job",
     "ShardJob",
     "load_manifest",
+    "parquet_options",
     "MANIFEST_NAME",
 ]
 
 OnError = Literal["fail", "skip"]
 EXIT_OK, EXIT_FAILED, EXIT_SKIPPED = 0, 1, 2
+# LZ4 (Parquet's LZ4_RAW codec) with BYTE_STREAM_SPLIT for the float columns: 30 % less CPU
+# per scene than zstd level 1 and 20 % fewer bytes (measured: docs/benchmarks.md, "Parquet
+# writer settings"). Codec and encoding are per column chunk in the file, so readers read
+# datasets written with either setting alike (no schema version change).
 _PARQUET_OPTS: dict[str, Any] = {
-    "compression": "zstd",
-    "compression_level": 1,
+    "compression": "lz4",
     "write_statistics": ["scenario_id"],
     # a CRC-32 per data page: a reader detects a flipped byte in the pages it decodes
     "write_page_checksum": True,
 }
 _DICT_COLUMNS = {"scenarios": ["scenario_id", "source_file"]}
+
+
+def _float_columns(schema: pa.Schema) -> list[str]:
+    """Parquet column paths of the float and double leaves of ``schema`` (flat columns and
+    lists of floats: the coordinates, kinematics and timestamps)."""
+    out = []
+    for f in schema:
+        typ, path = f.type, f.name
+        if pa.types.is_list(typ):
+            typ, path = typ.value_type, f"{path}.list.element"
+        if pa.types.is_floating(typ):
+            out.append(path)
+    return out
+
+
+def parquet_options(table: str) -> dict[str, Any]:
+    """``pyarrow.parquet.ParquetWriter`` keyword arguments for ``table`` (all but the path
+    and the schema): what every Parquet file of a converted dataset is written with."""
+    floats = _float_columns(SCHEMAS[table])
+    return {
+        **_PARQUET_OPTS,
+        "use_dictionary": _DICT_COLUMNS.get(table, ["scenario_id"]),
+        # byte planes of the floats: sign/exponent bytes compress, mantissa bytes do not
+        "use_byte_stream_split": floats or False,
+    }
 _MANIFEST_EVERY_S = 2.0
 
 
@@ -183,10 +213,7 @@ class _TableWriters:
             try:
                 if t not in self.writers:
                     self.writers[t] = pq.ParquetWriter(
-                        self.tmp[t],
-                        SCHEMAS[t],
-                        use_dictionary=_DICT_COLUMNS.get(t, ["scenario_id"]),
-                        **_PARQUET_OPTS,
+                        self.tmp[t], SCHEMAS[t], **parquet_options(t)
                     )
                 # one row group per batch in every table, so readers can go batch by batch
                 self.writers[t].write_table(table, row_group_size=max(table.num_rows, 1))
@@ -201,7 +228,7 @@ class _TableWriters:
                 if t in writers:
                     writers[t].close()
                 else:  # empty shards still get (empty) files, so every table has one
-                    pq.write_table(SCHEMAS[t].empty_table(), self.tmp[t], **_PARQUET_OPTS)
+                    pq.write_table(SCHEMAS[t].empty_table(), self.tmp[t], **parquet_options(t))
             except OSError as exc:
                 raise _output_error(exc, self.final[t]) from None
 
