@@ -57,6 +57,12 @@ def test_inconsistent_tables_name_the_table() -> None:
     wrong = dict(tables, map_features=sg.set_column(0, "scenario_id", swapped))
     with pytest.raises(ValueError, match="map_features: row 0 does not belong to scenario"):
         list(iter_scene_columns(wrong))
+    # read_scene_columns reads the ids of these tables as dictionary arrays: checked alike
+    as_dict = sg.set_column(0, "scenario_id", swapped.dictionary_encode())
+    with pytest.raises(ValueError, match="map_features: row 0 does not belong to scenario"):
+        list(iter_scene_columns(dict(tables, map_features=as_dict)))
+    good = sg.set_column(0, "scenario_id", sg.column("scenario_id").dictionary_encode())
+    assert len(list(iter_scene_columns(dict(tables, map_features=good)))) == 2
 
 
 def test_incomplete_read_skips_optional_columns_only(dataset: Path) -> None:

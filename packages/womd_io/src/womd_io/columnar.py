@@ -238,7 +238,9 @@ def _check_owner(table: pa.Table, name: str, order: list[str], counts: np.ndarra
     total = int(counts.sum())
     if table.num_rows != total:
         raise ValueError(f"{name}: {table.num_rows} rows, the scenarios table accounts for {total}")
-    enc = table.column("scenario_id").combine_chunks().dictionary_encode()
+    enc = table.column("scenario_id").combine_chunks()
+    if not pa.types.is_dictionary(enc.type):
+        enc = enc.dictionary_encode()
     index = {sid: k for k, sid in enumerate(order)}
     pos = np.array([index.get(s, -1) for s in enc.dictionary.to_pylist()], np.int64)
     got = pos[_np(enc.indices).astype(np.int64)] if total else np.zeros(0, np.int64)
@@ -318,7 +320,11 @@ def _columns(table: str, complete: bool) -> list[str]:
 
 
 def _shard_scene_columns(shard: DatasetShard, complete: bool) -> Iterator[SceneColumns]:
-    pfs = {t: _open_checked(shard, t) for t in TABLE_NAMES}
+    # the per-row scenario ids only serve the ownership check: read as dictionary indices
+    pfs = {
+        t: _open_checked(shard, t, () if t == "scenarios" else ("scenario_id",))
+        for t in TABLE_NAMES
+    }
     groups = {pf.metadata.num_row_groups for pf in pfs.values()}
     # files written by convert: row group i of every table holds the same batch
     batches: list[int | None] = list(range(groups.pop())) if len(groups) == 1 else [None]

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, overload
@@ -135,12 +135,15 @@ def dataset_shards(
 _DAMAGE = (OSError, ValueError, KeyError, IndexError, TypeError, pa.ArrowException)
 
 
-def open_parquet(path: Location) -> pq.ParquetFile:
+def open_parquet(path: Location, read_dictionary: Sequence[str] = ()) -> pq.ParquetFile:
     """Open one table file of a dataset (local or URL), verifying page checksums as pages are
-    read; a damaged footer raises :class:`IntegrityError` naming the file."""
+    read; a damaged footer raises :class:`IntegrityError` naming the file. The string columns
+    ``read_dictionary`` are read as dictionary arrays (no Python or Arrow string per row)."""
     source: Any = open_random(path) if is_remote(path) else path
     try:
-        return pq.ParquetFile(source, page_checksum_verification=True)
+        return pq.ParquetFile(
+            source, page_checksum_verification=True, read_dictionary=list(read_dictionary) or None
+        )
     except _DAMAGE as exc:
         raise IntegrityError(f"{path}: unreadable Parquet ({_short(exc)}); reconvert it") from None
 
@@ -149,12 +152,19 @@ def _short(exc: BaseException) -> str:
     return " ".join(str(exc).split())[:200]
 
 
-def _open_checked(shard: DatasetShard, t: str) -> pq.ParquetFile:
-    """Open table ``t`` and check its footer against the schema and the sidecar's row count."""
+def _open_checked(
+    shard: DatasetShard, t: str, read_dictionary: Sequence[str] = ()
+) -> pq.ParquetFile:
+    """Open table ``t`` and check its footer against the schema and the sidecar's row count
+    (``read_dictionary``: as :func:`open_parquet`)."""
     path = shard.files[t]
-    pf = open_parquet(path)
+    pf = open_parquet(path, read_dictionary)
+    want = SCHEMAS[t]
+    for name in read_dictionary:
+        k = want.get_field_index(name)
+        want = want.set(k, want.field(k).with_type(pa.dictionary(pa.int32(), pa.string())))
     try:
-        schema_ok = pf.schema_arrow.remove_metadata().equals(SCHEMAS[t])
+        schema_ok = pf.schema_arrow.remove_metadata().equals(want)
         rows = pf.metadata.num_rows
     except _DAMAGE as exc:
         raise IntegrityError(
