@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +32,15 @@ KEEP_BEST_METRICS: dict[str, tuple[str, bool]] = {
 #: ``bezier`` (it emits ``bezier_degree`` control points of a Bezier curve that starts at the
 #: agent, so every mode is a polynomial of that degree in time: smooth by construction)
 TRAJECTORY_PARAMS = ("positions", "bezier")
+
+# Default DataLoader workers of `sparmodel train`, from the measured loader rate
+# (docs/benchmarks.md, "Training data loading"): one worker (SceneDataset + collate_scenes,
+# batch 64) delivers at least WORKER_SCENES_PER_S scenes per CPU-second; the paper's schedule
+# (64 epochs of ~487k scenes in 21 h on one GPU) needs GPU_SCENES_PER_S. Rule: enough workers
+# for twice the need (a worker's core is shared with other work, the page cache may be cold).
+GPU_SCENES_PER_S = 412.0
+WORKER_SCENES_PER_S = 555.0
+DEFAULT_WORKERS = math.ceil(2 * GPU_SCENES_PER_S / WORKER_SCENES_PER_S)
 
 
 @dataclass(frozen=True)
@@ -185,7 +195,7 @@ class TrainConfig:
     grad_clip: float = 5.0
     score_weight: float = 1.0
     seed: int = 0
-    workers: int = 2
+    workers: int = DEFAULT_WORKERS
     device: str = "auto"
     amp: bool = True
     resume: bool = False
