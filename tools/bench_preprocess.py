@@ -27,6 +27,9 @@ Rows (each a whole command in a fresh process, except the floor):
   ``validation/``: ``tf.data.TFRecordDataset`` -> ``scenario_pb2.Scenario.ParseFromString`` ->
   per-object Python loops -> one pickle per scene. Its multiprocessing pool gets one shard, so
   one worker process does all the per-scene work.
+* ``womd-io convert (REF)``, with ``--before REF``: the same command and timer with the
+  ``womd_io`` sources of git ref ``REF`` (``git archive`` into the work folder, first on
+  ``PYTHONPATH``): today's code against the code before a change, in the same run.
 * ``upb parse floor``: in this process, ``womd_io.proto.scenario_pb2.Scenario.ParseFromString``
   of every payload, already in memory (protobuf's upb backend; nothing is decoded further).
 
@@ -52,10 +55,12 @@ import resource
 import shutil
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from io import BytesIO
 from pathlib import Path
 
 from google.protobuf.internal import api_implementation
@@ -63,6 +68,7 @@ from womd_io.proto import scenario_pb2
 from womd_io.tfrecord import iter_records, write_records
 
 SAMPLE = Path("womd") / "motion_data_one_scenario.tfrecord"
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _data_root() -> Path:
@@ -175,7 +181,8 @@ _TIMER = (
     "print(json.dumps({{'cpu': time.process_time() - c, 'wall': time.perf_counter() - t}}))\n"
 )
 CONVERT_TIMED = _TIMER.format(
-    imports="from womd_io.convert import convert",
+    imports="from womd_io.convert import convert\nimport womd_io\n"
+    "print(json.dumps({'module': womd_io.__file__}))",
     call="r = convert([sys.argv[1]], sys.argv[2], workers=1, progress=False)\n"
     "assert r.exit_code == 0, r",
 )
@@ -186,11 +193,13 @@ MTR_TIMED = _TIMER.format(
 )
 
 
-def run_command(cmd: list[str], cwd: Path | None = None) -> tuple[float, float, str]:
+def run_command(
+    cmd: list[str], cwd: Path | None = None, env: dict[str, str] | None = None
+) -> tuple[float, float, str]:
     """(CPU seconds of the command and its reaped children, wall seconds, stdout)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
@@ -226,6 +235,8 @@ class Tool:
     timed_code: str
     input_layout: str  # "file": the shard itself; "mtr": IN/training/SHARD + IN/validation
     outputs: Callable[[Path], int]  # output folder -> number of scenes written
+    env: dict[str, str] | None = None  # environment of its processes (None: this one's)
+    module_root: Path | None = None  # with env: womd_io must be imported from under here
 
 
 def _mtr_input(shard: Path, root: Path) -> Path:
@@ -248,10 +259,14 @@ def measure(tool: Tool, shard: Path, scenes: int, work: Path, repeat: int) -> tu
             else:
                 inp = _mtr_input(shard, root) if tool.input_layout == "mtr" else shard
                 cmd = tool.whole(inp, out)
-            cpu, wall, stdout = run_command(cmd, cwd=tool.cwd)
+            cpu, wall, stdout = run_command(cmd, cwd=tool.cwd, env=tool.env)
             if timed:
-                inner = json.loads(stdout.strip().splitlines()[-1])
+                lines = stdout.strip().splitlines()
+                inner = json.loads(lines[-1])
                 cpu, wall = inner["cpu"], inner["wall"]
+                module = json.loads(lines[0]).get("module", "") if len(lines) > 1 else ""
+                if tool.module_root is not None and not module.startswith(str(tool.module_root)):
+                    raise RuntimeError(f"{tool.name} imported {module}, not {tool.module_root}")
             written = tool.outputs(out)
             if written != scenes:
                 raise RuntimeError(f"{tool.name} wrote {written} scenes, expected {scenes}")
@@ -268,11 +283,26 @@ def _parquet_scenes(out: Path) -> int:
     return sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "scenarios").glob("*.parquet"))
 
 
-def convert_tool() -> Tool:
+def export_packages(ref: str, dest: Path) -> Path:
+    """``packages/`` of git ``ref`` under ``dest`` (``git archive``); returns ``dest``."""
+    blob = subprocess.run(
+        ["git", "-C", str(REPO), "archive", ref, "packages"], check=True, capture_output=True
+    ).stdout
+    with tarfile.open(fileobj=BytesIO(blob)) as tar:
+        tar.extractall(dest, filter="data")
+    return dest
+
+
+def convert_tool(before: str | None = None, src_root: Path | None = None) -> Tool:
+    """``womd-io convert`` of this checkout, or (``before``) of the sources under ``src_root``."""
     exe = Path(sys.executable).with_name("womd-io")
-    cli = [str(exe)] if exe.exists() else [sys.executable, "-m", "womd_io.cli"]
+    cli = [str(exe)] if exe.exists() and before is None else [sys.executable, "-m", "womd_io.cli"]
+    env = module_root = None
+    if before is not None and src_root is not None:
+        module_root = src_root / "packages" / "womd_io" / "src"
+        env = {**os.environ, "PYTHONPATH": str(module_root)}
     return Tool(
-        name="womd-io convert",
+        name="womd-io convert" if before is None else f"womd-io convert ({before})",
         python=sys.executable,
         cwd=None,
         whole=lambda src, out: [
@@ -288,6 +318,8 @@ def convert_tool() -> Tool:
         timed_code=CONVERT_TIMED,
         input_layout="file",
         outputs=_parquet_scenes,
+        env=env,
+        module_root=module_root,
     )
 
 
@@ -347,6 +379,8 @@ def bench_input(name: str, payloads: list[bytes], args: argparse.Namespace) -> l
     extra = {"tfrecord_bytes_per_scene": shard.stat().st_size / n}
     rows = [Row("upb parse floor", name, upb_floor(payloads, args.repeat), extra=extra)]
     tools = [(convert_tool(), args.repeat)]
+    if args.before is not None:
+        tools.append((convert_tool(args.before, args.before_src), args.repeat))
     if args.mtr_script is not None:
         tools.append((mtr_tool(args.mtr_script, args.mtr_python), args.mtr_repeat))
     for tool, repeat in tools:
@@ -404,6 +438,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     "(or an MTR checkout); without it the MTR row is skipped")  # fmt: skip
     ap.add_argument("--mtr-python", default=None,
                     help="Python with tensorflow and waymo-open-dataset for MTR")  # fmt: skip
+    ap.add_argument("--before", metavar="REF", default=None,
+                    help="also run womd-io convert of git ref REF (e.g. 297e56e), same shards")  # fmt: skip
     ap.add_argument("--work", type=Path, default=None, help="scratch folder (default: temp)")
     ap.add_argument("--json", type=Path, default=None, help="write all numbers here")
     ap.add_argument("--markdown", type=Path, default=None, help="write the table here")
@@ -442,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="bench_preprocess_") as tmp:
         args.work_dir = (args.work or Path(tmp)).resolve()
+        args.before_src = None
+        if args.before is not None:
+            args.before_src = export_packages(args.before, args.work_dir / "before-src")
         sample = _data_root() / SAMPLE
         if args.real_scenes >= 2 and sample.is_file():
             rows += bench_input("real", real_payloads(sample, args.real_scenes), args)
