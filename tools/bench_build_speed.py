@@ -18,6 +18,10 @@ two versions alternate, ``--repeat`` times each, so machine load hits both alike
 * *incl. start-up*: user + system CPU of the child (``RUSAGE_CHILDREN``) less that second build:
   interpreter, imports and the first build, i.e. one fresh ``scenegraph build`` of the shard.
 
+With ``--own-parquet`` each version reads the Parquet that its own ``womd_io`` converted (the
+pipeline as each version ships it: e.g. zstd files before, LZ4 + byte-stream-split files
+after) instead of one dataset converted by this checkout.
+
 Lowest of the runs, per scene. Each run also hashes the cache's Arrow shards: both versions must
 write identical bytes (the tool fails otherwise), and it reports cache bytes / TFRecord bytes.
 """
@@ -75,12 +79,32 @@ def export_ref(ref: str, dest: Path) -> Path:
     return dest
 
 
-def child_run(src_root: Path, pq: Path, out: Path) -> dict[str, Any]:
+CONVERT = """
+import sys
+from womd_io.convert import convert
+assert convert([sys.argv[1]], sys.argv[2], workers=1, progress=False).exit_code == 0
+"""
+
+
+def _env(src_root: Path) -> dict[str, str]:
     env = dict(os.environ)
     pkgs = src_root / "packages"
     env["PYTHONPATH"] = os.pathsep.join(
         [str(pkgs / "womd_io" / "src"), str(pkgs / "scenegraph" / "src")]
     )
+    return env
+
+
+def convert_with(src_root: Path, shard: Path, out: Path) -> Path:
+    """``shard`` converted to Parquet under ``out`` by the ``womd_io`` of ``src_root``."""
+    cmd = [sys.executable, "-c", CONVERT, str(shard), str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, env=_env(src_root))
+    return out
+
+
+def child_run(src_root: Path, pq: Path, out: Path) -> dict[str, Any]:
+    env = _env(src_root)
+    pkgs = src_root / "packages"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.run(
         [sys.executable, "-c", CHILD, str(pq), str(out)],
@@ -99,18 +123,30 @@ def child_run(src_root: Path, pq: Path, out: Path) -> dict[str, Any]:
 
 
 def bench_input(
-    name: str, payloads: list[bytes], work: Path, versions: dict[str, Path], repeat: int
+    name: str,
+    payloads: list[bytes],
+    work: Path,
+    versions: dict[str, Path],
+    repeat: int,
+    own_parquet: bool = False,
 ) -> dict[str, Any]:
     from womd_io.convert import convert
 
     shard = write_tfrecord(work / name / "tfrecord", payloads)
-    pq = work / name / "parquet"
-    convert([shard], pq, workers=1, progress=False)
+    if own_parquet:
+        pqs = {
+            v: convert_with(root, shard, work / name / f"parquet-{v}")
+            for v, root in versions.items()
+        }
+    else:
+        pq = work / name / "parquet"
+        convert([shard], pq, workers=1, progress=False)
+        pqs = dict.fromkeys(versions, pq)
     n = len(payloads)
     runs: dict[str, list[dict[str, Any]]] = {v: [] for v in versions}
     for k in range(repeat):
         for v, root in versions.items():
-            runs[v].append(child_run(root, pq, work / name / f"out-{v}-{k}"))
+            runs[v].append(child_run(root, pqs[v], work / name / f"out-{v}-{k}"))
     hashes = {v: {tuple(r["sha256"]) for r in rs} for v, rs in runs.items()}
     if len({h for hs in hashes.values() for h in hs}) != 1:
         raise RuntimeError(f"{name}: the versions wrote different cache bytes: {hashes}")
@@ -119,6 +155,7 @@ def bench_input(
         res[v] = {
             "cpu_ms_after_startup": [1e3 * r["cpu_s"] / n for r in rs],
             "cpu_ms_incl_startup": [1e3 * r["whole_cpu_s"] / n for r in rs],
+            "parquet_bytes_per_scene": sum(p.stat().st_size for p in pqs[v].rglob("*.parquet")) / n,
         }
     tf_bytes = shard.stat().st_size
     res["cache_over_tfrecord"] = runs["after"][0]["cache_bytes"] / tf_bytes
@@ -128,8 +165,9 @@ def bench_input(
 def markdown(results: list[dict[str, Any]], before: str) -> str:
     lines = [
         "| input | version | CPU ms/scene after start-up (min; all runs) | "
-        "CPU ms/scene incl. start-up (min) | speed-up after start-up | cache / TFRecord |",
-        "| --- | --- | ---: | ---: | ---: | ---: |",
+        "CPU ms/scene incl. start-up (min) | speed-up after start-up | cache / TFRecord | "
+        "Parquet read, kB/scene |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in results:
         b = min(r["before"]["cpu_ms_after_startup"])
@@ -140,7 +178,7 @@ def markdown(results: list[dict[str, Any]], before: str) -> str:
             lines.append(
                 f"| {r['input']} | {label} | **{min(after):.2f}** ({runs}) | "
                 f"{min(r[v]['cpu_ms_incl_startup']):.1f} | {b / min(after):.2f}x | "
-                f"{r['cache_over_tfrecord']:.3f} |"
+                f"{r['cache_over_tfrecord']:.3f} | {r[v]['parquet_bytes_per_scene'] / 1e3:.0f} |"
             )
     return "\n".join(lines) + "\n"
 
@@ -155,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--synth-scenes", type=int, default=32, help="synthetic scenes (0: none)")
     ap.add_argument("--synth-seed", type=int, default=0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--own-parquet", action="store_true",
+                    help="each version reads the Parquet its own womd_io converted")  # fmt: skip
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
@@ -166,14 +206,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.real_scenes > 0 and sample.is_file():
             payloads = real_payloads(sample, args.real_scenes)
             name = f"real x{args.real_scenes}"
-            results.append(bench_input(name, payloads, work, versions, args.repeat))
+            results.append(
+                bench_input(name, payloads, work, versions, args.repeat, args.own_parquet)
+            )
         elif args.real_scenes > 0:
             print(f"real sample not found at {sample}; skipped", file=sys.stderr)
         if args.synth_scenes > 0:
             payloads = synthetic_payloads(args.synth_scenes, args.synth_seed)
             name = f"synthetic {args.synth_scenes}"
-            results.append(bench_input(name, payloads, work, versions, args.repeat))
-    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "before": args.before,
+            results.append(
+                bench_input(name, payloads, work, versions, args.repeat, args.own_parquet)
+            )
+    meta = {"cpu": cpu_model(), "cores": os.cpu_count(), "before": args.before, "own_parquet": args.own_parquet,
             "load_start": load0, "load_end": os.getloadavg()[0]}  # fmt: skip
     print(f"{meta}\n\n{markdown(results, args.before)}")
     if args.json is not None:
