@@ -127,6 +127,8 @@ def parquet_options(table: str) -> dict[str, Any]:
         # byte planes of the floats: sign/exponent bytes compress, mantissa bytes do not
         "use_byte_stream_split": floats or False,
     }
+
+
 _MANIFEST_EVERY_S = 2.0
 
 
