@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 from womd_io.codec import decode_scenario, decode_scenario_columns, decode_scenario_generic
-from womd_io.convert import convert
+from womd_io.convert import convert, parquet_options
 from womd_io.proto import scenario_pb2
 from womd_io.tables import scenarios_to_tables
 from womd_io.tfrecord import iter_records, write_records
@@ -92,17 +92,11 @@ def stages(payloads: list[bytes], repeat: int) -> dict[str, float]:
 
         def write() -> None:
             for name, t in tables.items():
-                pq.write_table(
-                    t,
-                    Path(d) / f"{name}.parquet",
-                    compression="zstd",
-                    compression_level=1,
-                    use_dictionary=["scenario_id"],
-                    write_statistics=["scenario_id"],
-                )
+                # the settings convert writes with (womd_io.convert.parquet_options)
+                pq.write_table(t, Path(d) / f"{name}.parquet", **parquet_options(name))
 
         _, c = timed(write, repeat)
-    out["write Parquet (zstd 1)"] = statistics.median(c) / n * 1e3
+    out["write Parquet (convert's settings)"] = statistics.median(c) / n * 1e3
     return out
 
 
@@ -287,7 +281,7 @@ def main() -> None:
             "",
             f"`{cmd.strip()}` (`tools/bench_convert.py`). Machine: {os.cpu_count()} cores of an "
             f"{cpu_model()}, Python {platform.python_version()}, shared with other jobs while it ran. "
-            "End to end = TFRecord read + CRC checks + decode + Arrow tables + zstd Parquet files "
+            "End to end = TFRecord read + CRC checks + decode + Arrow tables + Parquet files "
             "on disk + manifest, one worker process (`convert(..., workers=1)`). "
             "*Per core* is scenes per CPU-second of that process; *wall* is scenes per "
             f"wall-clock second (lower when other jobs share the cores). {args.repeat} runs each; "

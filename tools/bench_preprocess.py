@@ -20,7 +20,7 @@ Inputs (written under ``--work``, a temporary folder by default):
 Rows (each a whole command in a fresh process, except the floor):
 
 * ``womd-io convert``: ``womd-io convert SHARD --out DIR --workers 1 --no-progress``
-  (TFRecord -> four zstd Parquet tables + manifest).
+  (TFRecord -> four Parquet tables + manifest).
 * ``MTR data_preprocess.py``: ``PYTHON data_preprocess.py IN OUT`` run with the working directory
   ``--mtr-dir`` (a scratch folder holding MTR's ``data_preprocess.py`` and ``waymo_types.py``;
   MTR's code is never part of this repository), IN holding ``training/SHARD`` and an empty
