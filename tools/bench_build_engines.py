@@ -34,7 +34,7 @@ from bench_preprocess import real_payloads
 
 
 def _shards(d: Path, n: int, scenes: int) -> list[Path]:
-    from womd_io.tfrecord import write_records
+    from womd_io import write_records
 
     payloads = real_payloads(SAMPLE, n * scenes)
     paths = [d / f"training.tfrecord-{i:05d}-of-{n:05d}" for i in range(n)]
@@ -76,10 +76,8 @@ def main() -> None:
     args = ap.parse_args()
 
     import fsspec
-    from scenegraph.cache import build_cache
-    from scenegraph.config import GraphConfig
-    from womd_io.convert import convert
-    from womd_io.engine import import_ray
+    from scenegraph import GraphConfig, build_cache
+    from womd_io import convert, import_ray
 
     cfg = GraphConfig.preset("paper")
     total = args.shards * args.scenes

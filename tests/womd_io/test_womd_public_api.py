@@ -18,8 +18,13 @@ _SUBMODULE_IMPORT = re.compile(r"^\s*(?:from|import)\s+womd_io\.(\w+)", re.MULTI
 _FENCE = re.compile(r"^```[^\n]*\n(.*?)^```", re.MULTILINE | re.DOTALL)
 # the generated protobuf classes are the wire schema, public as a data format
 _SCHEMA = {"proto"}
-# a benchmark of the conversion's stages times the internals one by one, on purpose
-_STAGE_BENCHMARKS = {"bench_convert.py": {"codec", "tables"}}
+# benchmarks of the conversion's stages and writer settings time the internals, on purpose;
+# bench_build_speed's child script runs against an older git ref (module paths)
+_STAGE_BENCHMARKS = {
+    "bench_convert.py": {"codec", "tables", "convert"},
+    "bench_parquet_settings.py": {"codec", "tables", "convert", "tfrecord"},
+    "bench_build_speed.py": {"convert"},
+}
 
 
 def test_every_public_name_resolves() -> None:
