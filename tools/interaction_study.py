@@ -123,8 +123,9 @@ def _subset(preds: Any, keep: set[str]) -> Any:
     )
 
 
-def score(preds: Any, part: dict[str, Any]) -> dict[str, Any]:
-    """minADE / minFDE / miss rate at 8 s per group and overall (type-averaged, WOMD)."""
+def score(preds: Any, part: dict[str, Any], top1: bool = False) -> dict[str, Any]:
+    """minADE / minFDE / miss rate at 8 s per group and overall (type-averaged, WOMD); with
+    ``top1`` also the ADE / FDE / miss rate of the highest-scored mode (``top1_*``)."""
     from sparmodel.evaluate import evaluate_predictions
 
     out: dict[str, Any] = {}
@@ -139,7 +140,24 @@ def score(preds: Any, part: dict[str, Any]) -> dict[str, Any]:
         r8 = next(r for r in mm.by_horizon if r.horizon_s == 8)
         out[name] = {"min_ade": r8.min_ade, "min_fde": r8.min_fde, "miss_rate": r8.miss_rate,
                      "objects": r8.num_objects}  # fmt: skip
+        if top1 and preds.num_modes > 1:
+            one = evaluate_predictions(_top1(_subset(preds, keep)),
+                                       [s for s in scns if s.scenario_id in keep],
+                                       with_map=False)  # fmt: skip
+            t8 = next(r for r in one.by_horizon if r.horizon_s == 8)
+            out[name].update(top1_ade=t8.min_ade, top1_fde=t8.min_fde, top1_miss_rate=t8.miss_rate)
     return out
+
+
+def _top1(preds: Any) -> Any:
+    """The highest-scored mode of every object (``sparmodel.metrics.top_modes``)."""
+    from sparmodel.metrics import top_modes
+    from sparmodel.predictions import Predictions
+
+    traj, scores = top_modes(preds.trajectories, preds.scores, 1)
+    return Predictions(scenario_id=preds.scenario_id, object_id=preds.object_id,
+                       trajectories=traj, scores=scores.astype(np.float32),
+                       steps=preds.steps)  # fmt: skip
 
 
 def _ids(part: dict[str, Any], pick: Any) -> set[str]:
@@ -247,14 +265,57 @@ def run_key(run: str, seed: int) -> str:
     return f"{run}|seed={seed}"
 
 
-def _model_config(run: str, preset: str) -> Any:
+#: run-name options after the variant (``full:bezier``, ``full:linear`` ...) -> ModelConfig fields
+RUN_OPTIONS: dict[str, dict[str, Any]] = {
+    "bezier": {"trajectory_param": "bezier"},
+    "positions": {"trajectory_param": "positions"},
+    "mlp": {"message": "mlp"},
+    "linear": {"message": "linear"},
+    "scores": {"mode_scores": True},
+    "noscores": {"mode_scores": False},
+}
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["message=mlp", "mode_scores=true"]`` -> ModelConfig overrides (typed by the field)."""
+    import dataclasses as dc
+
     from sparmodel.config import ModelConfig
 
-    variant, _, param = run.partition(":")
-    return ModelConfig.preset(preset, variant=variant, trajectory_param=param or "positions")
+    types = {f.name: f.type for f in dc.fields(ModelConfig)}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types:
+            raise SystemExit(f"--model {item!r}: expected FIELD=VALUE with a ModelConfig field")
+        kind = str(types[key])
+        if kind == "bool":
+            out[key] = value.lower() in ("1", "true", "yes")
+        elif kind == "int":
+            out[key] = int(value)
+        elif kind == "float":
+            out[key] = float(value)
+        else:
+            out[key] = value
+    return out
 
 
-def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, preset: str) -> dict:
+def _model_config(run: str, preset: str, overrides: dict[str, Any]) -> Any:
+    """``variant[:option[+option]]``: the study's ``--model`` overrides, then the run's
+    options (:data:`RUN_OPTIONS`)."""
+    from sparmodel.config import ModelConfig
+
+    variant, _, opts = run.partition(":")
+    fields = dict(overrides)
+    for opt in filter(None, opts.split("+")):
+        fields.update(RUN_OPTIONS[opt])
+    return ModelConfig.preset(preset, variant=variant, **fields)
+
+
+def train_and_score(
+    run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
+    overrides: dict[str, Any],
+) -> dict:  # fmt: skip
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
     from sparmodel.demo import BudgetConfig, predict_all, train_for_budget
@@ -264,13 +325,14 @@ def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, pres
     budget = BudgetConfig(seconds=1e9, max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
                           val_points=0)  # fmt: skip
     t0 = time.perf_counter()
-    model, hist = train_for_budget(_model_config(run, preset), tr["graphs"], budget)
+    model, hist = train_for_budget(_model_config(run, preset, overrides), tr["graphs"], budget)
     train_s = time.perf_counter() - t0
     preds = predict_all(model, he["graphs"], 8)
     rec: dict[str, Any] = {
         "run": run, "seed": seed, "steps": len(hist.step), "epochs": hist.epochs,
+        "model": model.config.to_dict(),
         "train_s": train_s, "final_loss": float(np.mean(hist.loss[-20:])),
-        "metrics": score(preds, he),
+        "metrics": score(preds, he, top1=model.config.mode_scores),
         "smoothness": {name: smoothness(_subset(preds, ids), he) for name, ids in (
             ("normal", _ids(he, lambda g: g == "normal")),
             ("probes", _ids(he, lambda g: g != "normal"))) if ids},
@@ -278,9 +340,11 @@ def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, pres
     cfg = model.config
     ablate = {}
     if cfg.use_a2a:
-        ablate["no_A2A"] = score(predict_all(model, _without(he["graphs"], "A2A"), 8), he)
+        ablate["no_A2A"] = score(predict_all(model, _without(he["graphs"], "A2A"), 8), he,
+                                 top1=cfg.mode_scores)  # fmt: skip
     if cfg.use_til:
-        ablate["no_TiL"] = score(predict_all(model, _without(he["graphs"], "A2L"), 8), he)
+        ablate["no_TiL"] = score(predict_all(model, _without(he["graphs"], "A2L"), 8), he,
+                                 top1=cfg.mode_scores)  # fmt: skip
     rec["ablate"] = ablate
     rec["attribution"] = attribution(model, he)
     return rec
@@ -320,7 +384,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--preset", default="cpu-small", help="ModelConfig preset")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--runs", nargs="+", default=list(RUNS), choices=list(RUNS))
+    ap.add_argument(
+        "--runs",
+        nargs="+",
+        default=list(RUNS),
+        help="VARIANT[:OPTION[+OPTION]] with options "
+        + ", ".join(RUN_OPTIONS)
+        + f" (default: {' '.join(RUNS)})",
+    )
+    ap.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="ModelConfig overrides of every run, e.g. message=mlp "
+                    "trajectory_param=bezier mode_scores=true")  # fmt: skip
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES),
                     help="probe families in the split (e.g. one family alone, with "
                     "--train-normal 0 --heldout-normal 0)")  # fmt: skip
@@ -338,6 +412,11 @@ def main(argv: list[str] | None = None) -> int:
              "heldout_probes", "data_seed", "steps", "batch_scenes", "lr", "preset")}  # fmt: skip
     if args.families != list(FAMILIES):
         setup["families"] = args.families
+    overrides = parse_overrides(args.model)
+    for run in args.runs:
+        _model_config(run, args.preset, overrides)  # a bad run name fails before any work
+    if overrides:
+        setup["model"] = overrides
     if data.get("setup") and data["setup"] != setup:
         print(f"{args.out} holds runs of another setup; use another --out", file=sys.stderr)
         return 2
@@ -360,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
         futs = {
             pool.submit(train_and_score, r, s, args.steps, args.batch_scenes, args.lr,
-                        args.preset): (r, s)
+                        args.preset, overrides): (r, s)
             for r, s in todo
         }  # fmt: skip
         for k, fut in enumerate(as_completed(futs)):
@@ -399,24 +478,32 @@ def markdown(data: dict[str, Any]) -> str:
     runs = list(data.get("runs", {}).values())
     ref = data.get("reference") or {}
     lines: list[str] = []
+    # the variants in the paper's order, then the other run names
+    names = [r for r in ("full", "AL+G12", "AL+G2") if any(x["run"] == r for x in runs)]
+    names += sorted({x["run"] for x in runs} - set(names))
+    top1 = any("top1_fde" in x["metrics"].get("overall", {}) for x in runs)
     present = set(ref["cv"]) if ref else {c for x in runs for c in x["metrics"]}
     cols = tuple(c for c in (*GROUPS, "overall") if c in present)
     fams = tuple(c for c in FAMILIES if c in present)
-    for metric, title in (("min_fde", "minFDE@8s (m)"), ("miss_rate", "miss rate @8s")):
+    tables = [("min_fde", "minFDE@8s (m)"), ("miss_rate", "miss rate @8s")]
+    if top1:
+        tables += [("top1_fde", "most likely mode (top-1) FDE@8s (m)"),
+                   ("top1_miss_rate", "most likely mode (top-1) miss rate @8s")]  # fmt: skip
+    for metric, title in tables:
         lines += [f"### {title}, mean ± sample std over seeds", "",
                   "| predictor | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
         if ref:
             cv = ref["cv"]
+            base = metric.replace("top1_fde", "min_fde").replace("top1_", "")
             lines.append(
-                "| constant velocity | - | "
-                + " | ".join(f"{cv[c][metric]:.3f}" for c in cols)
-                + " |"
+                "| constant velocity | - | " + " | ".join(f"{cv[c][base]:.3f}" for c in cols) + " |"
             )
             orc = ref["oracle"]
+            base = metric.replace("top1_fde", "min_fde").replace("top1_", "")
             lines.append("| probe oracle (1 mode) | - | " + " | ".join(
-                f"{orc[c][metric]:.3f}" if c in orc else "-" for c in cols) + " |")  # fmt: skip
-        for r in RUNS:
-            sel = [x for x in runs if x["run"] == r]
+                f"{orc[c][base]:.3f}" if c in orc else "-" for c in cols) + " |")  # fmt: skip
+        for r in names:
+            sel = [x for x in runs if x["run"] == r and metric in x["metrics"]["overall"]]
             if sel:
                 seeds = ",".join(str(x["seed"]) for x in sorted(sel, key=lambda x: x["seed"]))
                 cells = [_ms([x["metrics"][c][metric] for x in sel]) for c in cols]
@@ -428,21 +515,29 @@ def markdown(data: dict[str, Any]) -> str:
         lines.append("")
     lines += ["### Messages removed at inference (minFDE@8s, m; mean over seeds)", "",
               "| model | removed | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
-    for r in RUNS:
+    for r in names:
         sel = [x for x in runs if x["run"] == r]
         if not sel:
             continue
-        lines.append(f"| {r} | nothing | " + " | ".join(
-            _ms([x["metrics"][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
-        for name in ("no_A2A", "no_TiL"):
-            if name in sel[0]["ablate"]:
-                lines.append(f"| {r} | {name[3:]} | " + " | ".join(
-                    _ms([x["ablate"][name][c]["min_fde"] for x in sel]) for c in cols) + " |")  # fmt: skip
+        for key in ("min_fde", "top1_fde") if top1 else ("min_fde",):
+            if key not in sel[0]["metrics"]["overall"]:
+                continue
+            tag = "" if key == "min_fde" else " (top-1)"
+
+            def cell(m: dict[str, Any], c: str, key: str = key) -> float:
+                return m[c][key]
+
+            lines.append(f"| {r}{tag} | nothing | " + " | ".join(
+                _ms([cell(x["metrics"], c) for x in sel]) for c in cols) + " |")  # fmt: skip
+            for name in ("no_A2A", "no_TiL"):
+                if name in sel[0]["ablate"]:
+                    lines.append(f"| {r}{tag} | {name[3:]} | " + " | ".join(
+                        _ms([cell(x["ablate"][name], c) for x in sel]) for c in cols) + " |")  # fmt: skip
     lines.append("")
     lines += ["### Gradient attribution of the probe agent's endpoint (share of the gradient norm "
               "on the key agent / own inputs; mean over seeds)", "",
               "| model | " + " | ".join(fams) + " |", "|---|" + "---|" * len(fams)]  # fmt: skip
-    for r in RUNS:
+    for r in names:
         sel = [x for x in runs if x["run"] == r]
         if sel:
             cells = []
@@ -455,7 +550,7 @@ def markdown(data: dict[str, Any]) -> str:
     lines += ["### Smoothness and diversity (held-out; normal scenes / probe scenes)", "",
               "| model | minFDE@8s overall | mean abs jerk, modes (m/s³) | ground truth (m/s³) "
               "| endpoint spread (m) | train s |", "|---|---|---|---|---|---|"]  # fmt: skip
-    for r in RUNS:
+    for r in names:
         sel = [x for x in runs if x["run"] == r]
         if sel:
 
@@ -472,10 +567,10 @@ def markdown(data: dict[str, Any]) -> str:
     per_seed = sorted({x["seed"] for x in runs})
     if per_seed:
         lines += [f"Per seed minFDE@8s (m), {' / '.join((*fams, 'overall'))}:", "",
-                  "| seed | " + " | ".join(RUNS) + " |", "|---|" + "---|" * len(RUNS)]  # fmt: skip
+                  "| seed | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]  # fmt: skip
         for s in per_seed:
             row = []
-            for r in RUNS:
+            for r in names:
                 m = [x for x in runs if x["run"] == r and x["seed"] == s]
                 row.append(" / ".join(f"{m[0]['metrics'][c]['min_fde']:.2f}"
                                       for c in (*fams, "overall")) if m else "-")  # fmt: skip

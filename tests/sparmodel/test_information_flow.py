@@ -1,7 +1,8 @@
 """Information flow: an agent's prediction changes exactly along the paths its variant allows.
 
-For every variant (``full``, ``AL+G12``, ``AL+G2``), a random-weight and a briefly trained
-model, and every attention kernel (unblocked segments, small blocks of segments, small blocks
+For every variant (``full``, ``AL+G12``, ``AL+G2``), both message functions (``linear``,
+``mlp``: the target's own features enter the mlp message, which adds no path), a random-weight
+and a briefly trained model, and every attention kernel (unblocked segments, small blocks of segments, small blocks
 of CSR kernels), one input node (an agent's history and size, or a lane's points) is perturbed
 and the change of every agent's six trajectories is compared with the reachability computed
 from the graph's CSR relations:
@@ -37,7 +38,7 @@ from scenegraph.collate import collate
 from scenegraph.graph import SceneGraph
 from sparmodel.batch import EdgeSet, GraphBatch
 from sparmodel.blocking import Blocking
-from sparmodel.config import VARIANTS, ModelConfig
+from sparmodel.config import MESSAGE_FUNCTIONS, VARIANTS, ModelConfig
 from sparmodel.model import SparSceneModel
 from sparmodel.train import make_optimizer, train_step
 
@@ -141,9 +142,9 @@ def observed_reach(model: SparSceneModel, g: SceneGraph, kind: str, blocking: Bl
     return change.numpy(), scale
 
 
-def _model(variant: str, trained: bool, g: SceneGraph) -> SparSceneModel:
+def _model(variant: str, trained: bool, g: SceneGraph, message: str = "linear") -> SparSceneModel:
     torch.manual_seed(0)
-    cfg = ModelConfig.preset("tiny", variant=variant, future_steps=12)
+    cfg = ModelConfig.preset("tiny", variant=variant, future_steps=12, message=message)
     model = SparSceneModel(cfg)
     if trained:
         batch = GraphBatch.from_graph(collate([g, random_graph(4, num_agents=8, num_lanes=9)]))
@@ -181,20 +182,22 @@ def test_scene_has_proper_reachable_subsets(scene):
     assert (~scene.agents.visible).any()  # invisible agents reach lanes only through A2L
 
 
+@pytest.mark.parametrize("message", MESSAGE_FUNCTIONS)
 @pytest.mark.parametrize("trained", [False, True], ids=["random", "trained"])
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_outputs_change_exactly_along_allowed_paths(scene, variant, trained):
-    model = _model(variant, trained, scene)
+def test_outputs_change_exactly_along_allowed_paths(scene, variant, trained, message):
+    model = _model(variant, trained, scene, message)
     from_agent, from_lane = allowed_reach(scene, model.config)
     for name, blocking in KERNELS.items():
         ca, scale = observed_reach(model, scene, "agent", blocking)
         assert scale > 0.1
-        _check(ca, from_agent.T, f"{variant} {name} agent->agent")
+        _check(ca, from_agent.T, f"{variant} {message} {name} agent->agent")
         cl, _ = observed_reach(model, scene, "lane", blocking)
-        _check(cl, from_lane.T, f"{variant} {name} lane->agent")
+        _check(cl, from_lane.T, f"{variant} {message} {name} lane->agent")
 
 
-def test_check_catches_a_reversed_a2a_direction(scene):
+@pytest.mark.parametrize("message", MESSAGE_FUNCTIONS)
+def test_check_catches_a_reversed_a2a_direction(scene, message):
     # the same scene with every A2A edge reversed (i -> j instead of j -> i): the reach
     # computed from the correct graph must now disagree with what the model shows
     a2a = scene.relations["A2A"]
@@ -206,7 +209,7 @@ def test_check_catches_a_reversed_a2a_direction(scene):
         scene.agents.pose, scene.agents.pose,
     )  # fmt: skip
     wrong = dataclasses.replace(scene, relations={**scene.relations, "A2A": rev})
-    model = _model("full", False, scene)
+    model = _model("full", False, scene, message)
     from_agent, _ = allowed_reach(scene, model.config)
     ca, _ = observed_reach(model, wrong, "agent", KERNELS["segments"])
     with pytest.raises(AssertionError, match="without a path|did not reach"):

@@ -20,6 +20,7 @@ from sparmodel.metrics import (
     object_metrics,
     speed_scale,
     subsample_to_2hz,
+    top_modes,
     trajectory_headings,
 )
 
@@ -389,3 +390,25 @@ def test_metrics_invariant_under_rigid_motion_and_mode_permutation_of_extras() -
     for name in ("min_ade", "min_fde", "miss", "overlap"):
         np.testing.assert_allclose(getattr(shuffled, name), getattr(base, name), err_msg=name)
     assert (base.min_fde[~np.isnan(base.min_fde)] >= 0).all()
+
+
+def test_top_modes_selects_by_score_and_scores_the_most_likely_mode() -> None:
+    # two objects, three modes; endpoint errors of the modes at 8 s: 0, 10, 20 m
+    st = straight_states(0.0, 0.0, 0.0, 10.0)[None]
+    gt = gt_of(st)
+    truth = exact_pred(st, 1)[0, 0]  # [16, 2]
+    modes = np.stack([truth + [0.0, dy] for dy in (0.0, 10.0, 20.0)])  # [3, 16, 2]
+    traj = np.stack([modes, modes])  # [2, 3, 16, 2]
+    scores = np.array([[0.1, 0.7, 0.2], [0.5, 0.5, 0.1]])
+    top, top_score = top_modes(traj, scores, 1)
+    assert top.shape == (2, 1, 16, 2)
+    np.testing.assert_array_equal(top[:, 0, -1, 1] - truth[-1, 1], [10.0, 0.0])  # tie: first
+    np.testing.assert_array_equal(top_score, [[0.7], [0.5]])
+    two, _ = top_modes(traj, scores, 2)
+    np.testing.assert_array_equal(two[0, :, -1, 1] - truth[-1, 1], [10.0, 20.0])
+    # the most likely mode's FDE through the official code, beside best of three
+    one = object_metrics(top[:1], None, gt, [0])
+    best = object_metrics(traj[:1], scores[:1], gt, [0])
+    assert one.min_fde[0, 2] == pytest.approx(10.0) and best.min_fde[0, 2] == pytest.approx(0.0)
+    with pytest.raises(ValueError, match="k must be in 1..3"):
+        top_modes(traj, scores, 4)

@@ -6,6 +6,12 @@ For an edge ``j -> i`` with edge embedding ``e_ij`` and ``H`` heads of width ``D
 * ``a_ij = softmax_{j in N(i)} (q_i . (k_j + k_e) / sqrt(D))`` per head (segment softmax over
   the target-grouped CSR ``ptr``),
 * ``m_i = W_o sum_j a_ij (v_j + v_e)``,
+* with ``message="mlp"`` (:data:`sparmodel.config.MESSAGE_FUNCTIONS`) the key and value of an
+  edge are instead one non-linear message function of the target, the source and the edge,
+  ``[k_ij | v_ij] = W_2 relu(W_d LN(x_i) + W_s LN(x_j) + W_e e_ij + b_1) + b_2`` (the paper's
+  ``phi(x_i, x_j, e_ij)``, Sec. III.E, which names it "a learnable message function" without
+  fixing its form), so a message can depend on a combination such as "stopped *and* directly
+  ahead" before the attention sums it; ``linear`` (the default) is the sum of projections above,
 * gated update ``x_i <- x_i + g_i * (m_i - x_i)`` with ``g_i = sigmoid(W_g [x_i, m_i])``;
   a target without incoming edges keeps ``x_i`` (``g_i = 0``),
 * optionally a position-wise feed-forward block ``x <- x + FFN(LN(x))`` (``ffn_mult > 0``; not
@@ -39,12 +45,16 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from sparmodel.blocking import HeadCSR, TargetBlocks, target_blocks
+
+#: ``edge_kv(edge_emb, src, e0, e1) -> [e1 - e0, 2h]``: keys and values of a range of edges
+EdgeMessages = Callable[[torch.Tensor, torch.Tensor, int, int], torch.Tensor]
 
 
 def _cat_bias(lin_a: nn.Linear, lin_b: nn.Linear) -> torch.Tensor | None:
@@ -64,24 +74,54 @@ class GatedGraphAttention(nn.Module):
     -> [Nd, h]``; edges must be grouped by target in CSR order (``ptr`` is the CSR row pointer,
     ``edge_index[1][ptr[i]:ptr[i + 1]] == i``). ``blocks`` (optional, a
     :class:`~sparmodel.blocking.TargetBlocks` of the same ``ptr``) only changes how the work is
-    scheduled, not the result.
+    scheduled, not the result. ``message``: ``linear`` (sum of projections) or ``mlp``
+    (non-linear ``phi(x_i, x_j, e_ij)``), see the module docstring.
     """
 
-    def __init__(self, hidden: int, heads: int, ffn_mult: int = 2, dropout: float = 0.0) -> None:
+    # the linear message's projections (``message="linear"`` only)
+    k: nn.Linear
+    v: nn.Linear
+    edge_k: nn.Linear
+    edge_v: nn.Linear
+
+    def __init__(
+        self,
+        hidden: int,
+        heads: int,
+        ffn_mult: int = 2,
+        dropout: float = 0.0,
+        message: str = "linear",
+    ) -> None:
         super().__init__()
         if hidden % heads:
             raise ValueError(f"hidden ({hidden}) must be divisible by heads ({heads})")
+        if message not in ("linear", "mlp"):
+            raise ValueError(f"message must be 'linear' or 'mlp', got {message!r}")
+        self.message = message
         self.hidden, self.heads, self.head_dim = hidden, heads, hidden // heads
         self.scale = 1.0 / math.sqrt(self.head_dim)
         self.norm_src = nn.LayerNorm(hidden)
         self.norm_dst = nn.LayerNorm(hidden)
         self.q = nn.Linear(hidden, hidden)
-        # no key biases: a bias on k_j or k_e adds the same logit to every edge of a target,
-        # which the softmax cancels (its gradient is exactly zero)
-        self.k = nn.Linear(hidden, hidden, bias=False)
-        self.v = nn.Linear(hidden, hidden)
-        self.edge_k = nn.Linear(hidden, hidden, bias=False)
-        self.edge_v = nn.Linear(hidden, hidden)
+        self.msg: nn.ModuleDict | None = None
+        if message == "linear":
+            # no key biases: a bias on k_j or k_e adds the same logit to every edge of a
+            # target, which the softmax cancels (its gradient is exactly zero)
+            self.k = nn.Linear(hidden, hidden, bias=False)
+            self.v = nn.Linear(hidden, hidden)
+            self.edge_k = nn.Linear(hidden, hidden, bias=False)
+            self.edge_v = nn.Linear(hidden, hidden)
+        else:
+            # phi(x_i, x_j, e_ij): first layer split by input (each part is projected once per
+            # node or edge and gathered), hidden width = hidden, output [k | v]
+            self.msg = nn.ModuleDict(
+                {
+                    "src": nn.Linear(hidden, hidden),
+                    "dst": nn.Linear(hidden, hidden, bias=False),
+                    "edge": nn.Linear(hidden, hidden, bias=False),
+                    "out": nn.Linear(hidden, 2 * hidden),
+                }
+            )
         self.out = nn.Linear(hidden, hidden)
         self.gate = nn.Linear(2 * hidden, hidden)
         self.dropout = nn.Dropout(dropout) if dropout else nn.Identity()
@@ -111,18 +151,11 @@ class GatedGraphAttention(nn.Module):
         src = edge_index[0]
         if blocks is None:
             blocks = target_blocks(ptr, edge_index[1], None)
-        q = self.q(self.norm_dst(x_dst)) * self.scale  # [Nd, h], pre-scaled
-        # biases of the node and the edge projections are summed once per node (k_j + k_e needs
-        # only their sum); the edge GEMM then has no bias to broadcast into its [E, 2h] output
-        b_kv, b_ekv = _cat_bias(self.k, self.v), _cat_bias(self.edge_k, self.edge_v)
-        if b_kv is not None and b_ekv is not None:
-            b_kv = b_kv + b_ekv
-        elif b_ekv is not None:
-            b_kv = b_ekv
-        kv = F.linear(  # [Ns, 2h] = [k | v] (+ edge biases), one GEMM
-            self.norm_src(x_src), torch.cat([self.k.weight, self.v.weight]), b_kv
-        )
-        w_ekv = torch.cat([self.edge_k.weight, self.edge_v.weight])  # [2h, h]
+        x_dst_n = self.norm_dst(x_dst)
+        q = self.q(x_dst_n) * self.scale  # [Nd, h], pre-scaled
+        edge_kv = self._linear_messages(x_src) if self.msg is None else self._mlp_messages(
+            x_src, x_dst_n, edge_index[1]
+        )  # fmt: skip
         use_csr = (
             blocks.head_csr is not None
             and blocks.heads == self.heads
@@ -135,9 +168,7 @@ class GatedGraphAttention(nn.Module):
             # torch.sparse CSR says once per process that it is in beta
             warnings.filterwarnings("ignore", "Sparse CSR tensor support", UserWarning)
             for b, (t0, t1, e0, e1, local_ptr) in enumerate(blocks.spans()):
-                ekv = F.linear(edge_emb[e0:e1], w_ekv)  # [Eb, 2h]
-                # in place is autograd-safe: a linear layer does not keep its output
-                ekv += kv.index_select(0, src[e0:e1])  # [k_j + k_e | v_j + v_e]
+                ekv = edge_kv(edge_emb, src, e0, e1)  # [Eb, 2h] = [k_ij | v_ij]
                 if use_csr:
                     assert blocks.head_csr is not None
                     parts.append(self._attend_csr(q[t0:t1], ekv, blocks.head_csr[b]))
@@ -146,6 +177,44 @@ class GatedGraphAttention(nn.Module):
                         self._attend_segments(q[t0:t1], ekv, blocks.local_dst[e0:e1], local_ptr)
                     )
         return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    def _linear_messages(self, x_src: torch.Tensor) -> EdgeMessages:
+        """``[k_j + k_e | v_j + v_e]`` of the edges ``e0:e1`` (the paper's default form)."""
+        # biases of the node and the edge projections are summed once per node (k_j + k_e needs
+        # only their sum); the edge GEMM then has no bias to broadcast into its [E, 2h] output
+        b_kv, b_ekv = _cat_bias(self.k, self.v), _cat_bias(self.edge_k, self.edge_v)
+        if b_kv is not None and b_ekv is not None:
+            b_kv = b_kv + b_ekv
+        elif b_ekv is not None:
+            b_kv = b_ekv
+        kv = F.linear(  # [Ns, 2h] = [k | v] (+ edge biases), one GEMM
+            self.norm_src(x_src), torch.cat([self.k.weight, self.v.weight]), b_kv
+        )
+        w_ekv = torch.cat([self.edge_k.weight, self.edge_v.weight])  # [2h, h]
+
+        def edge_kv(edge_emb: torch.Tensor, src: torch.Tensor, e0: int, e1: int) -> torch.Tensor:
+            ekv = F.linear(edge_emb[e0:e1], w_ekv)  # [Eb, 2h]
+            # in place is autograd-safe: a linear layer does not keep its output
+            return ekv.add_(kv.index_select(0, src[e0:e1]))
+
+        return edge_kv
+
+    def _mlp_messages(
+        self, x_src: torch.Tensor, x_dst_n: torch.Tensor, dst: torch.Tensor
+    ) -> EdgeMessages:
+        """``phi(x_i, x_j, e_ij) = [k_ij | v_ij]`` of the edges ``e0:e1`` (``message="mlp"``):
+        the first layer's node terms are computed once per node and gathered per edge."""
+        assert self.msg is not None
+        hs = self.msg["src"](self.norm_src(x_src))  # [Ns, h] (with the first layer's bias)
+        hd = self.msg["dst"](x_dst_n)  # [Nd, h]
+        w_e, out = self.msg["edge"], self.msg["out"]
+
+        def edge_kv(edge_emb: torch.Tensor, src: torch.Tensor, e0: int, e1: int) -> torch.Tensor:
+            z = w_e(edge_emb[e0:e1])  # [Eb, h]
+            z = z.add_(hs.index_select(0, src[e0:e1])).add_(hd.index_select(0, dst[e0:e1]))
+            return out(torch.relu(z))  # [Eb, 2h]
+
+        return edge_kv
 
     def _attend_csr(self, q: torch.Tensor, ekv: torch.Tensor, csr: HeadCSR) -> torch.Tensor:
         """One block on CSR kernels (no autograd): ``q`` ``[Nb, h]`` pre-scaled, ``ekv``

@@ -31,6 +31,11 @@ KEEP_BEST_METRICS: dict[str, tuple[str, bool]] = {
 #: ``bezier`` (it emits ``bezier_degree`` control points of a Bezier curve that starts at the
 #: agent, so every mode is a polynomial of that degree in time: smooth by construction)
 TRAJECTORY_PARAMS = ("positions", "bezier")
+#: message function of the attention layers (:mod:`sparmodel.attention`): ``linear`` (key and
+#: value are sums of a source and an edge projection) or ``mlp`` (one non-linear
+#: ``phi(x_i, x_j, e_ij)``; the paper, Sec. III.E, names a "learnable message function" without
+#: fixing its form)
+MESSAGE_FUNCTIONS = ("linear", "mlp")
 
 
 @dataclass(frozen=True)
@@ -41,7 +46,8 @@ class ModelConfig:
     divisible), ``ffn_mult`` the width multiplier of the per-layer feed-forward block (0 disables
     it), ``decoder_hidden`` the width of the decoder MLPs. Input scales divide raw metric inputs
     (metres, m/s) before the first linear layer; ``output_scale`` multiplies the decoder output.
-    ``trajectory_param`` picks the decoder output (:data:`TRAJECTORY_PARAMS`).
+    ``trajectory_param`` picks the decoder output (:data:`TRAJECTORY_PARAMS`), ``message`` the
+    attention layers' message function (:data:`MESSAGE_FUNCTIONS`).
     """
 
     hidden: int = 128
@@ -65,6 +71,7 @@ class ModelConfig:
     output_scale: float = 10.0
     trajectory_param: str = "positions"
     bezier_degree: int = 7
+    message: str = "linear"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -73,6 +80,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.trajectory_param must be one of {TRAJECTORY_PARAMS}, "
                 f"got {self.trajectory_param!r}"
+            )
+        if self.message not in MESSAGE_FUNCTIONS:
+            raise ValueError(
+                f"ModelConfig.message must be one of {MESSAGE_FUNCTIONS}, got {self.message!r}"
             )
         for name in (
             "hidden",

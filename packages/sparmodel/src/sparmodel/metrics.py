@@ -522,6 +522,30 @@ def _overlap_per_step(top: F64, gt: GroundTruth, targets: I64, config: MetricsCo
     return out
 
 
+def top_modes(
+    pred_trajectory: npt.ArrayLike, pred_score: npt.ArrayLike, k: int = 1
+) -> tuple[F64, F64]:
+    """The ``k`` highest-scored modes of every object, best first: ``([K, k, T, 2], [K, k])``.
+
+    ``pred_trajectory`` ``[K, M, T, 2]``, ``pred_score`` ``[K, M]`` (any real scores; ties keep
+    the mode order). Scoring the result with ``k = 1`` gives the most-likely-mode ADE, FDE and
+    miss rate (a diagnostic next to the official best-of-``M`` metrics, which it leaves
+    untouched: it only selects modes before them).
+    """
+    traj = np.asarray(pred_trajectory, dtype=np.float64)
+    score = np.asarray(pred_score, dtype=np.float64)
+    if traj.ndim != 4 or score.shape != traj.shape[:2]:
+        raise ValueError(
+            f"top_modes: need trajectories [K, M, T, 2] and scores [K, M], got "
+            f"{traj.shape} and {score.shape}"
+        )
+    if not 1 <= k <= traj.shape[1]:
+        raise ValueError(f"top_modes: k must be in 1..{traj.shape[1]}, got {k}")
+    order = np.argsort(-score, axis=1, kind="stable")[:, :k]  # [K, k]
+    rows = np.arange(traj.shape[0])[:, None]
+    return traj[rows, order], score[rows, order]
+
+
 def _check_scores(score: npt.ArrayLike | None, g: int, m_all: int) -> F64:
     if score is None:
         return np.ones((g, m_all))

@@ -114,7 +114,9 @@ class SparSceneModel(nn.Module):
 
         def stack(n: int) -> nn.ModuleList:
             return nn.ModuleList(
-                GatedGraphAttention(h, config.heads, config.ffn_mult, config.dropout)
+                GatedGraphAttention(
+                    h, config.heads, config.ffn_mult, config.dropout, config.message
+                )
                 for _ in range(n)
             )
 

@@ -1,0 +1,191 @@
+"""Diagnostics of the interaction probes: is the probe solvable from the graph, and how fast?
+
+Two checks (issue 13, docs/results.md "Diagnostics"):
+
+* ``edges``: for a few probe scenes, the A2A edges that arrive at the ego (source track,
+  ``[dx, dy, cos, sin]`` in the ego's frame), the key agent's last history rows (its own frame)
+  and the lanes through which TiL could carry it (the key agent's A2L lanes that are also the
+  ego's L2A lanes);
+* ``mlp``: an upper bound of learnability at a CPU budget. A small MLP is trained on hand-made
+  features read from the built graph, with the model's own loss (best of six, smooth L1, plus
+  mode scores) and batch size, for ``--steps`` steps, once with the ego's own state only
+  (speed) and once with the key agent's relative state added (relative position and heading
+  from the ego<-key A2A edge or, when the key agent is occluded, from its last seen pose; its
+  speed; steps since it was seen). Reported: held-out endpoint error at 8 s of the best of
+  six modes (minFDE) and of the highest-scored mode (top-1), per family.
+
+Example::
+
+    uv run python tools/interaction_diagnostics.py edges --families queue occluded_leader
+    uv run python tools/interaction_diagnostics.py mlp --families queue occluded_leader \\
+        --train-probes 400 --steps 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
+
+
+def _probe_graphs(families: list[str], seed: int, n: int) -> list[tuple[str, Any, Any]]:
+    from scenegraph.build import build_scene_graph
+    from scenegraph.config import GraphConfig
+    from womd_io.synthetic import ProbeConfig, generate_probe
+
+    gcfg = GraphConfig.preset("paper")
+    out = []
+    for fam in families:
+        cfg = ProbeConfig.preset(fam)
+        for i in range(n):
+            p = generate_probe(seed, cfg, i)
+            out.append((fam, p, build_scene_graph(p.scenario, gcfg)))
+    return out
+
+
+def _node(g: Any, track: int) -> int | None:
+    hit = np.flatnonzero(g.agents.track_index == track)
+    return int(hit[0]) if hit.size else None
+
+
+def key_features(p: Any, g: Any) -> np.ndarray:
+    """``[8]``: ego speed; key agent relative x, y (ego frame, /50 m), cos, sin of the relative
+    heading, key speed along its heading (/10 m/s), steps since seen (/10), whether an A2A edge
+    ego<-key exists. Read from the scenario at its last valid step (the graph's A2A edge holds
+    the same pose for a visible key agent)."""
+    tr, cur = p.scenario.tracks, p.scenario.current_time_index
+    e, k = p.ego, p.key_agent
+    seen = int(np.flatnonzero(tr.valid[k, : cur + 1])[-1])
+    xy = tr.xy()
+    c, s = np.cos(tr.heading[e, cur]), np.sin(tr.heading[e, cur])
+    d = xy[k, seen] - xy[e, cur]
+    rel = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    dh = float(tr.heading[k, seen] - tr.heading[e, cur])
+    vk = float(np.hypot(tr.velocity_x[k, seen], tr.velocity_y[k, seen]))
+    ve = float(np.hypot(tr.velocity_x[e, cur], tr.velocity_y[e, cur]))
+    ego, key = _node(g, e), _node(g, k)
+    a2a = g.relations["A2A"]
+    direct = ego is not None and key is not None and key in a2a.indices[
+        a2a.indptr[ego] : a2a.indptr[ego + 1]]  # fmt: skip
+    return np.array([ve / 10, rel[0] / 50, rel[1] / 50, np.cos(dh), np.sin(dh), vk / 10,
+                     (cur - seen) / 10, float(direct)], np.float32)  # fmt: skip
+
+
+def cmd_edges(args: argparse.Namespace) -> None:
+    np.set_printoptions(precision=3, suppress=True, linewidth=140)
+    for fam, p, g in _probe_graphs(args.families, args.seed, args.scenes):
+        ego, key = _node(g, p.ego), _node(g, p.key_agent)
+        assert ego is not None
+        a2a, a2l, l2a = g.relations["A2A"], g.relations["A2L"], g.relations["L2A"]
+        s, e = a2a.indptr[ego], a2a.indptr[ego + 1]
+        print(f"{fam} scene {p.scenario.scenario_id} interacts={p.interacts}")
+        src = g.agents.track_index[a2a.indices[s:e]]
+        for t, attr in zip(src, a2a.attr[s:e].reshape(-1, 4), strict=True):
+            tag = " <- key agent" if t == p.key_agent else ""
+            print(f"  A2A ego <- track {t}: [dx dy cos sin] = {attr}{tag}")
+        if key is None:
+            print("  key agent not in the graph")
+            continue
+        print(
+            f"  key history, last 3 rows [dx dy vx vy cos sin valid]:\n{g.agents.history[key, -3:]}"
+        )
+        key_lanes = a2l.targets()[a2l.indices == key]
+        ego_lanes = l2a.indices[l2a.indptr[ego] : l2a.indptr[ego + 1]]
+        both = np.intersect1d(key_lanes, ego_lanes)
+        print(
+            f"  key A2L lanes {len(key_lanes)}, ego L2A lanes {len(ego_lanes)}, shared {len(both)}"
+        )
+
+
+def _targets(p: Any, g: Any) -> np.ndarray:
+    ego = _node(g, p.ego)
+    return np.asarray(g.agents.future[ego], np.float32)  # [80, 2], ego frame
+
+
+def cmd_mlp(args: argparse.Namespace) -> None:
+    import torch
+    from sparmodel.loss import trajectory_loss
+    from torch import nn
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    train = _probe_graphs(args.families, args.seed, args.train_probes)
+    held = _probe_graphs(args.families, args.seed + 1000, args.heldout_probes)
+
+    def arrays(rows: list[tuple[str, Any, Any]]) -> tuple[torch.Tensor, torch.Tensor, list[str]]:
+        x = np.stack([key_features(p, g) for _, p, g in rows])
+        y = np.stack([_targets(p, g) for _, p, g in rows])
+        return torch.from_numpy(x), torch.from_numpy(y), [f for f, _, _ in rows]
+
+    xtr, ytr, _ = arrays(train)
+    xhe, yhe, fhe = arrays(held)
+    print(f"data: {time.perf_counter() - t0:.0f} s", flush=True)
+    result: dict[str, Any] = {}
+    for name, cols in (("own state only", [0]), ("own + key agent", list(range(8)))):
+        torch.manual_seed(args.seed)
+        m, f = 6, 80
+        net = nn.Sequential(nn.Linear(len(cols), 128), nn.ReLU(), nn.Linear(128, 128),
+                            nn.ReLU(), nn.Linear(128, m * (2 * f + 1)))  # fmt: skip
+        opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+        rng = np.random.default_rng(args.seed)
+        for _ in range(args.steps):
+            idx = torch.from_numpy(rng.choice(len(xtr), args.batch, replace=False))
+            out = net(xtr[idx][:, cols]).view(-1, m, 2 * f + 1)
+            traj, scores = out[..., : 2 * f].reshape(-1, m, f, 2) * 10, out[..., -1]
+            valid = torch.ones(len(idx), f, dtype=torch.bool)
+            lo = trajectory_loss(traj, ytr[idx], valid, torch.ones(len(idx), dtype=torch.bool),
+                                 scores, distributed=False)  # fmt: skip
+            opt.zero_grad()
+            lo.loss.backward()
+            opt.step()
+        with torch.no_grad():
+            out = net(xhe[:, cols]).view(-1, m, 2 * f + 1)
+            traj, scores = out[..., : 2 * f].reshape(-1, m, f, 2) * 10, out[..., -1]
+            fde = (traj[:, :, -1] - yhe[:, None, -1]).norm(dim=-1)  # [K, M]
+            best = fde.min(1).values
+            top1 = fde.gather(1, scores.argmax(1, keepdim=True))[:, 0]
+        row = {}
+        for fam in args.families:
+            sel = torch.tensor([x == fam for x in fhe])
+            row[fam] = {
+                "minFDE@8s": float(best[sel].mean()),
+                "top1_FDE@8s": float(top1[sel].mean()),
+            }
+        result[name] = row
+        print(name, json.dumps(row), flush=True)
+    result["setup"] = {k: getattr(args, k) for k in ("families", "train_probes", "heldout_probes",
+                       "steps", "batch", "seed")}  # fmt: skip
+    result["wall_s"] = time.perf_counter() - t0
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("edges", help="the ego's A2A edges and the key agent's features")
+    e.add_argument("--scenes", type=int, default=3, help="scenes per family")
+    m = sub.add_parser("mlp", help="learnability bound: MLP on hand-made key-agent features")
+    m.add_argument("--train-probes", type=int, default=400, help="training scenes per family")
+    m.add_argument("--heldout-probes", type=int, default=40)
+    m.add_argument("--steps", type=int, default=300)
+    m.add_argument("--batch", type=int, default=8, help="egos per step")
+    m.add_argument("--out", default=None, help="JSON file for the result")
+    for p in (e, m):
+        p.add_argument("--families", nargs="+", default=["queue", "occluded_leader"],
+                       choices=FAMILIES)  # fmt: skip
+        p.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    cmd_edges(args) if args.cmd == "edges" else cmd_mlp(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
