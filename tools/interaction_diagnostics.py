@@ -6,6 +6,10 @@ Two checks (issue 13, docs/results.md "Diagnostics"):
   ``[dx, dy, cos, sin]`` in the ego's frame), the key agent's last history rows (its own frame)
   and the lanes through which TiL could carry it (the key agent's A2L lanes that are also the
   ego's L2A lanes);
+* ``hedge``: the best-of-six error of a predictor that never looks at another agent: six
+  fixed fractions ``r_k`` of the constant-speed distance (1-D k-means of the training egos'
+  travelled distance over ``speed * 8 s``), placed on the ego's true path (which the map gives
+  every variant); what best-of-six scoring grants without any interaction;
 * ``mlp``: an upper bound of learnability at a CPU budget. A small MLP is trained on hand-made
   features read from the built graph, with the model's own loss (best of six, smooth L1, plus
   mode scores) and batch size, for ``--steps`` steps, once with the ego's own state only
@@ -17,6 +21,8 @@ Two checks (issue 13, docs/results.md "Diagnostics"):
 Example::
 
     uv run python tools/interaction_diagnostics.py edges --families queue occluded_leader
+    uv run python tools/interaction_diagnostics.py hedge --families queue yield crosswalk \
+        occluded_leader
     uv run python tools/interaction_diagnostics.py mlp --families queue occluded_leader \\
         --train-probes 400 --steps 300
 """
@@ -102,6 +108,50 @@ def cmd_edges(args: argparse.Namespace) -> None:
         )
 
 
+def _ego_path(p: Any) -> tuple[np.ndarray, np.ndarray, float]:
+    """The ego's current and future positions ``[81, 2]``, their arc lengths ``[81]`` and its
+    current speed."""
+    tr, cur = p.scenario.tracks, p.scenario.current_time_index
+    xy = tr.xy()[p.ego, cur:]
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    return xy, arc, float(np.hypot(tr.velocity_x[p.ego, cur], tr.velocity_y[p.ego, cur]))
+
+
+def _kmeans_1d(x: np.ndarray, k: int, iters: int = 100) -> np.ndarray:
+    c = np.quantile(x, (np.arange(k) + 0.5) / k)
+    for _ in range(iters):
+        lab = np.abs(x[:, None] - c[None]).argmin(1)
+        c = np.array([x[lab == j].mean() if (lab == j).any() else c[j] for j in range(k)])
+    return np.sort(c)
+
+
+def cmd_hedge(args: argparse.Namespace) -> None:
+    from womd_io.synthetic import ProbeConfig, generate_probe
+
+    result: dict[str, Any] = {}
+    for fam in args.families:
+        cfg = ProbeConfig.preset(fam)
+        train = [_ego_path(generate_probe(args.seed, cfg, i)) for i in range(args.train_probes)]
+        ratio = np.array([arc[-1] / max(v * 8.0, 0.1) for _, arc, v in train])
+        centres = _kmeans_1d(ratio, 6)
+        fde = []
+        for i in range(args.heldout_probes):
+            xy, arc, v = _ego_path(generate_probe(args.seed + 1000, cfg, i))
+            s = np.minimum(centres * v * 8.0, arc[-1] + 50.0)
+            # positions at arc length s on the true path (extended straight past its end)
+            last = (xy[-1] - xy[-2]) / max(np.hypot(*(xy[-1] - xy[-2])), 1e-9)
+            pts = np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], -1)
+            beyond = np.maximum(s - arc[-1], 0.0)[:, None]
+            pts = pts + beyond * last
+            fde.append(np.hypot(*(pts - xy[-1]).T).min())
+        result[fam] = {"hedge_minFDE@8s": float(np.mean(fde)), "fractions": centres.tolist()}
+        print(fam, json.dumps(result[fam]), flush=True)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+
+
 def _targets(p: Any, g: Any) -> np.ndarray:
     ego = _node(g, p.ego)
     return np.asarray(g.agents.future[ego], np.float32)  # [80, 2], ego frame
@@ -172,18 +222,22 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("edges", help="the ego's A2A edges and the key agent's features")
     e.add_argument("--scenes", type=int, default=3, help="scenes per family")
+    h = sub.add_parser("hedge", help="best of six without looking at other agents")
+    h.add_argument("--train-probes", type=int, default=400, help="training scenes per family")
+    h.add_argument("--heldout-probes", type=int, default=40)
+    h.add_argument("--out", default=None, help="JSON file for the result")
     m = sub.add_parser("mlp", help="learnability bound: MLP on hand-made key-agent features")
     m.add_argument("--train-probes", type=int, default=400, help="training scenes per family")
     m.add_argument("--heldout-probes", type=int, default=40)
     m.add_argument("--steps", type=int, default=300)
     m.add_argument("--batch", type=int, default=8, help="egos per step")
     m.add_argument("--out", default=None, help="JSON file for the result")
-    for p in (e, m):
+    for p in (e, h, m):
         p.add_argument("--families", nargs="+", default=["queue", "occluded_leader"],
                        choices=FAMILIES)  # fmt: skip
         p.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    cmd_edges(args) if args.cmd == "edges" else cmd_mlp(args)
+    {"edges": cmd_edges, "hedge": cmd_hedge, "mlp": cmd_mlp}[args.cmd](args)
     return 0
 
 

@@ -1,7 +1,8 @@
 """Interaction study: do the SparScene variants use the interactions they are built for?
 
-Trains ``full``, ``AL+G12`` and ``AL+G2`` (and ``full`` with the Bezier decoder,
-``full:bezier``) for the same number of optimiser steps over ``--seeds`` on one mix of normal
+Trains ``full``, ``AL+G12`` and ``AL+G2`` (by default with the Bezier decoder and mode scores,
+``--model``; run names may add options, e.g. ``full:mlp`` or ``full:positions``, see
+``RUN_OPTIONS``) for the same number of optimiser steps over ``--seeds`` on one mix of normal
 synthetic scenes (``womd_io.synthetic``, ``small`` preset) and interaction probes
 (``womd_io.synthetic.probes``: queue, yield, crosswalk, occluded leader), then scores the
 held-out scenes (other seed streams) per family and overall with the WOMD metrics
@@ -17,7 +18,9 @@ Per trained model it also measures:
   and on all other agents';
 * ``smoothness``: mean absolute jerk (m/s^3, third differences of the 10 Hz positions from
   the current one) of the predicted modes and of the ground truth, and the spread of the six
-  endpoints (mean pairwise distance at 8 s).
+  endpoints (mean pairwise distance at 8 s);
+* with mode scores, next to the best-of-six metrics, the ADE / FDE / miss rate of the
+  highest-scored mode alone (``top1_*``, :func:`sparmodel.metrics.top_modes`).
 
 Runs execute ``--jobs`` at a time in forked worker processes (one torch thread each) that share
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
@@ -25,9 +28,9 @@ atomic), and a rerun skips the runs already there.
 
 Example (what docs/results.md reports)::
 
-    uv run python tools/interaction_study.py --steps 500 --train-normal 40 --train-probes 400 \\
-        --seeds 0 1 2 --jobs 2 --out docs/results_interaction/study.json --markdown
-    uv run python tools/interaction_study.py --out docs/results_interaction/study.json \\
+    uv run python tools/interaction_study.py --steps 400 --train-normal 40 --train-probes 400 \\
+        --seeds 0 1 2 --jobs 3 --out docs/results_interaction/study2.json --markdown
+    uv run python tools/interaction_study.py --out docs/results_interaction/study2.json \\
         --only-markdown
 """
 
@@ -49,7 +52,9 @@ import numpy as np
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
-RUNS = ("full", "AL+G12", "AL+G2", "full:bezier")
+RUNS = ("full", "AL+G12", "AL+G2")
+#: ModelConfig overrides of every run unless ``--model`` says otherwise (docs/results.md)
+DEFAULT_MODEL = ("trajectory_param=bezier", "mode_scores=true")
 DT = 0.1
 
 # the split, built by the parent before the workers fork (they read it, never write it)
@@ -379,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heldout-normal", type=int, default=40)
     ap.add_argument("--heldout-probes", type=int, default=40, help="held-out scenes per family")
     ap.add_argument("--data-seed", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=500, help="optimiser steps per run (all runs)")
+    ap.add_argument("--steps", type=int, default=400, help="optimiser steps per run (all runs)")
     ap.add_argument("--batch-scenes", type=int, default=8)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--preset", default="cpu-small", help="ModelConfig preset")
@@ -392,9 +397,9 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(RUN_OPTIONS)
         + f" (default: {' '.join(RUNS)})",
     )
-    ap.add_argument("--model", nargs="*", default=[], metavar="FIELD=VALUE",
-                    help="ModelConfig overrides of every run, e.g. message=mlp "
-                    "trajectory_param=bezier mode_scores=true")  # fmt: skip
+    ap.add_argument("--model", nargs="*", default=list(DEFAULT_MODEL), metavar="FIELD=VALUE",
+                    help="ModelConfig overrides of every run (default: "
+                    f"{' '.join(DEFAULT_MODEL)}; none: --model with no value)")  # fmt: skip
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES),
                     help="probe families in the split (e.g. one family alone, with "
                     "--train-normal 0 --heldout-normal 0)")  # fmt: skip

@@ -2,34 +2,50 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from sparmodel.attention import GatedGraphAttention
+
+
+def _edge_kv(layer: GatedGraphAttention, xs, xd, ei, emb):
+    """``(k, v)`` ``[E, H, D]`` of every edge, by the formula of the layer's message function
+    (``mlp``: one explicit MLP on the concatenation ``[LN(x_i), LN(x_j), e_ij]``)."""
+    h, d = layer.heads, layer.head_dim
+    ns, nd = layer.norm_src(xs), layer.norm_dst(xd)
+    if layer.message == "linear":
+        k = layer.k(ns)[ei[0]] + layer.edge_k(emb)
+        v = layer.v(ns)[ei[0]] + layer.edge_v(emb)
+    else:
+        msg = layer.msg
+        w1 = torch.cat([msg["dst"].weight, msg["src"].weight, msg["edge"].weight], dim=1)
+        z = torch.cat([nd[ei[1]], ns[ei[0]], emb], dim=1) @ w1.t() + msg["src"].bias
+        k, v = msg["out"](torch.relu(z)).split(layer.hidden, dim=1)
+    return k.view(-1, h, d), v.view(-1, h, d)
 
 
 def _reference(layer: GatedGraphAttention, xs, xd, ei, emb):
     h, d = layer.heads, layer.head_dim
     q = layer.q(layer.norm_dst(xd)).view(-1, h, d)
-    ns = layer.norm_src(xs)
-    k, v = layer.k(ns).view(-1, h, d), layer.v(ns).view(-1, h, d)
-    ek, ev = layer.edge_k(emb).view(-1, h, d), layer.edge_v(emb).view(-1, h, d)
+    k, v = _edge_kv(layer, xs, xd, ei, emb)
     out = xd.clone()
     for i in range(xd.shape[0]):
         e = torch.nonzero(ei[1] == i).squeeze(1)
         if e.numel() == 0:
             continue
-        logits = (q[i] * (k[ei[0, e]] + ek[e])).sum(-1) / d**0.5  # [E_i, H]
+        logits = (q[i] * k[e]).sum(-1) / d**0.5  # [E_i, H]
         a = torch.softmax(logits, dim=0)
-        m = layer.out((a.unsqueeze(-1) * (v[ei[0, e]] + ev[e])).sum(0).reshape(-1))
+        m = layer.out((a.unsqueeze(-1) * v[e]).sum(0).reshape(-1))
         g = torch.sigmoid(layer.gate(torch.cat([xd[i], m])))
         x = xd[i] + g * (m - xd[i])
         out[i] = x + layer.ffn(x)
     return out
 
 
-def test_matches_reference_and_isolated_targets_keep_features():
+@pytest.mark.parametrize("message", ["linear", "mlp"])
+def test_matches_reference_and_isolated_targets_keep_features(message):
     torch.manual_seed(0)
     hidden, heads = 8, 2
-    layer = GatedGraphAttention(hidden, heads, ffn_mult=2)
+    layer = GatedGraphAttention(hidden, heads, ffn_mult=2, message=message)
     xs, xd = torch.randn(5, hidden), torch.randn(4, hidden)
     # CSR grouped by target; target 2 has no incoming edge
     src = torch.tensor([0, 3, 4, 1, 2, 0, 1, 4])
@@ -77,10 +93,11 @@ def _csr_graph(ns: int, nd: int, e: int, seed: int):
     return torch.stack([src, dst]), ptr
 
 
-def test_gradients_match_reference():
+@pytest.mark.parametrize("message", ["linear", "mlp"])
+def test_gradients_match_reference(message):
     torch.manual_seed(1)
     hidden, heads = 8, 2
-    layer = GatedGraphAttention(hidden, heads, ffn_mult=1).double()
+    layer = GatedGraphAttention(hidden, heads, ffn_mult=1, message=message).double()
     xs = torch.randn(6, hidden, dtype=torch.float64, requires_grad=True)
     xd = torch.randn(5, hidden, dtype=torch.float64, requires_grad=True)
     ei, ptr = _csr_graph(6, 5, 14, seed=3)
