@@ -8,8 +8,9 @@ Two checks (issue 13, docs/results.md "Diagnostics"):
   ego's L2A lanes);
 * ``hedge``: the best-of-six error of a predictor that never looks at another agent: six
   fixed fractions ``r_k`` of the constant-speed distance (1-D k-means of the training egos'
-  travelled distance over ``speed * 8 s``), placed on the ego's true path (which the map gives
-  every variant); what best-of-six scoring grants without any interaction;
+  travelled distance over ``speed * 8 s``), placed on the ego's lane path (which the map gives
+  every variant); what best-of-six scoring grants without any interaction; and the same with
+  one mode (the median fraction);
 * ``mlp``: an upper bound of learnability at a CPU budget. A small MLP is trained on hand-made
   features read from the built graph, with the model's own loss (best of six, smooth L1, plus
   mode scores) and batch size, for ``--steps`` steps, once with the ego's own state only
@@ -125,6 +126,25 @@ def _kmeans_1d(x: np.ndarray, k: int, iters: int = 100) -> np.ndarray:
     return np.sort(c)
 
 
+def _on_path(p: Any, cfg: Any, ahead: np.ndarray) -> np.ndarray:
+    """Global points ``[k, 2]`` at ``ahead`` metres along the ego's lane path (the family's map
+    path, extended straight past its end) from its current position."""
+    from womd_io.synthetic import probes
+
+    c, s = np.cos(p.rotation), np.sin(p.rotation)
+    r = np.array([[c, -s], [s, c]])
+    _, path = probes._map(cfg.family, None, cfg.piece_length)
+    seg = np.diff(path, axis=0)
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+    dense = np.linspace(0.0, cum[-1], int(cum[-1] / 0.05) + 1)
+    pts, _ = probes._path_points(path, dense)
+    tr, cur = p.scenario.tracks, p.scenario.current_time_index
+    here = (tr.xy()[p.ego, cur] - p.offset) @ r
+    s_now = float(dense[np.argmin(np.hypot(*(pts - here).T))])
+    out, _ = probes._path_points(path, s_now + ahead)
+    return out @ r.T + p.offset
+
+
 def cmd_hedge(args: argparse.Namespace) -> None:
     from womd_io.synthetic import ProbeConfig, generate_probe
 
@@ -133,19 +153,18 @@ def cmd_hedge(args: argparse.Namespace) -> None:
         cfg = ProbeConfig.preset(fam)
         train = [_ego_path(generate_probe(args.seed, cfg, i)) for i in range(args.train_probes)]
         ratio = np.array([arc[-1] / max(v * 8.0, 0.1) for _, arc, v in train])
-        centres = _kmeans_1d(ratio, 6)
-        fde = []
-        for i in range(args.heldout_probes):
-            xy, arc, v = _ego_path(generate_probe(args.seed + 1000, cfg, i))
-            s = np.minimum(centres * v * 8.0, arc[-1] + 50.0)
-            # positions at arc length s on the true path (extended straight past its end)
-            last = (xy[-1] - xy[-2]) / max(np.hypot(*(xy[-1] - xy[-2])), 1e-9)
-            pts = np.stack([np.interp(s, arc, xy[:, 0]), np.interp(s, arc, xy[:, 1])], -1)
-            beyond = np.maximum(s - arc[-1], 0.0)[:, None]
-            pts = pts + beyond * last
-            fde.append(np.hypot(*(pts - xy[-1]).T).min())
-        result[fam] = {"hedge_minFDE@8s": float(np.mean(fde)), "fractions": centres.tolist()}
-        print(fam, json.dumps(result[fam]), flush=True)
+        row: dict[str, Any] = {}
+        for k in (1, 6):
+            centres = _kmeans_1d(ratio, k) if k > 1 else np.median(ratio, keepdims=True)
+            fde = []
+            for i in range(args.heldout_probes):
+                probe = generate_probe(args.seed + 1000, cfg, i)
+                xy, _, v = _ego_path(probe)
+                pts = _on_path(probe, cfg, centres * v * 8.0)
+                fde.append(np.hypot(*(pts - xy[-1]).T).min())
+            row[f"modes={k}"] = {"minFDE@8s": float(np.mean(fde)), "fractions": centres.tolist()}
+        result[fam] = row
+        print(fam, json.dumps(row), flush=True)
     if args.out:
         from pathlib import Path
 

@@ -201,7 +201,7 @@ def smoothness(preds: Any, part: dict[str, Any]) -> dict[str, float]:
     return {
         "jerk_pred": float(jerk_pred.mean()),
         "jerk_gt": float(jerk_gt[ok].mean()),
-        "endpoint_spread": float(pair.sum((1, 2)).mean() / (m * (m - 1))),
+        "endpoint_spread": float(pair.sum((1, 2)).mean() / (m * (m - 1))) if m > 1 else math.nan,
     }
 
 
