@@ -172,3 +172,23 @@ def test_edge_encoder_gradients_equal_concatenation():
         torch.testing.assert_close(
             out["fast"][n], g, rtol=1e-9, atol=1e-12, msg=lambda m, n=n: f"{n}: {m}"
         )
+
+
+def test_message_option_validation_default_and_parameters():
+    from sparmodel.config import ModelConfig
+    from sparmodel.model import SparSceneModel
+
+    assert ModelConfig().message == "linear"  # the default reading of the paper's phi
+    with pytest.raises(ValueError, match="message must be one of"):
+        ModelConfig(message="gru")
+    with pytest.raises(ValueError, match="message must be 'linear' or 'mlp'"):
+        GatedGraphAttention(8, 2, message="gru")
+    linear = {k for k in GatedGraphAttention(8, 2).state_dict() if not k.startswith("ffn")}
+    # the linear layer keeps its parameter names (checkpoints of the default still load)
+    assert {"k.weight", "v.weight", "v.bias", "edge_k.weight", "edge_v.weight"} <= linear
+    assert not any(k.startswith("msg.") for k in linear)
+    mlp = set(GatedGraphAttention(8, 2, message="mlp").state_dict())
+    assert not mlp & {"k.weight", "v.weight", "edge_k.weight", "edge_v.weight"}
+    assert {"msg.src.weight", "msg.dst.weight", "msg.edge.weight", "msg.out.weight"} <= mlp
+    model = SparSceneModel(ModelConfig.preset("tiny", message="mlp"))
+    assert all(layer.message == "mlp" for layer in [*model.til, *model.l2a, *model.a2a])
