@@ -55,6 +55,7 @@ if TYPE_CHECKING:
     )
     from sparmodel.export import export_onnx, load_pretrained, onnx_session, run_onnx
     from sparmodel.interactive import JointPredictions, joint_from_marginal
+    from sparmodel.loss import trajectory_loss
     from sparmodel.metrics import (
         EVAL_TYPES,
         GroundTruth,
@@ -67,6 +68,7 @@ if TYPE_CHECKING:
         group_metrics,
         joint_metrics,
         object_metrics,
+        top_modes,
     )
     from sparmodel.model import ModelOutput, SparSceneModel, count_parameters
     from sparmodel.predict import predict_graphs
@@ -105,10 +107,11 @@ _EXPORTS = {
         ("export_onnx", "load_pretrained", "onnx_session", "run_onnx"), "sparmodel.export"
     ),
     **dict.fromkeys(("JointPredictions", "joint_from_marginal"), "sparmodel.interactive"),
+    "trajectory_loss": "sparmodel.loss",
     **dict.fromkeys(
         ("EVAL_TYPES", "GroundTruth", "MetricsConfig", "MotionMetrics", "ObjectMetrics",
          "TrajectoryType", "aggregate", "compute_motion_metrics", "group_metrics",
-         "joint_metrics", "object_metrics"),
+         "joint_metrics", "object_metrics", "top_modes"),
         "sparmodel.metrics",
     ),
     **dict.fromkeys(("ModelOutput", "SparSceneModel", "count_parameters"), "sparmodel.model"),
@@ -183,7 +186,9 @@ __all__ = [
     "synthesise_split",
     "train",
     "train_for_budget",
+    "top_modes",
     "train_step",
+    "trajectory_loss",
     "write_predictions",
     "write_submission",
 ]

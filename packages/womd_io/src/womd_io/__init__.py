@@ -71,6 +71,8 @@ if TYPE_CHECKING:
         generate_probe,
         generate_scenario,
         generate_scene,
+        points_along,
+        probe_ego_path,
         probe_oracle,
         write_synthetic_shards,
     )
@@ -101,7 +103,8 @@ _LAZY = {
     **dict.fromkeys(("DatasetCheck", "verify_dataset"), "womd_io.shards"),
     **dict.fromkeys(
         ("ProbeConfig", "ProbeFamily", "ProbeScene", "SynthConfig", "SyntheticScene",
-         "generate_probe", "generate_scenario", "generate_scene", "probe_oracle",
+         "generate_probe", "generate_scenario", "generate_scene", "points_along",
+         "probe_ego_path", "probe_oracle",
          "write_synthetic_shards"),
         "womd_io.synthetic",
     ),
@@ -182,6 +185,8 @@ __all__ = [
     "generate_scene",
     "import_ray",
     "iter_records",
+    "points_along",
+    "probe_ego_path",
     "probe_oracle",
     "read_scenarios",
     "read_tfrecord_scenarios",

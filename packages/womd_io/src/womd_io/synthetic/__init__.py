@@ -11,7 +11,15 @@ serialized ``Scenario`` protos. The model of the world is described in ``docs/sy
 """
 
 from .config import SynthConfig
-from .probes import ProbeConfig, ProbeFamily, ProbeScene, generate_probe, probe_oracle
+from .probes import (
+    ProbeConfig,
+    ProbeFamily,
+    ProbeScene,
+    generate_probe,
+    points_along,
+    probe_ego_path,
+    probe_oracle,
+)
 from .scene import AgentKind, SceneTruth, SyntheticScene, generate_scenario, generate_scene
 from .shards import write_synthetic_shards
 
@@ -20,6 +28,8 @@ __all__ = [
     "ProbeFamily",
     "ProbeScene",
     "generate_probe",
+    "points_along",
+    "probe_ego_path",
     "probe_oracle",
     "AgentKind",
     "SceneTruth",

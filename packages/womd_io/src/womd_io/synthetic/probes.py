@@ -251,6 +251,17 @@ def _lane(
     )  # fmt: skip
 
 
+def probe_ego_path(family: ProbeFamily, piece_length: float = PIECE) -> F64:
+    """The ego's lane path polyline ``[P, 2]`` of a probe family (local frame), as the
+    generator lays it out (for diagnostics that look along the ego's path)."""
+    return _map(family, None, piece_length)[1]
+
+
+def points_along(path: F64, s: F64) -> tuple[F64, F64]:
+    """Positions ``[T, 2]`` and headings ``[T]`` at arc lengths ``s`` along polyline ``path``."""
+    return _path_points(path, s)
+
+
 def _map(
     family: ProbeFamily, crosswalk_x: float | None, piece: float = PIECE
 ) -> tuple[list[MapFeature], F64]:
