@@ -197,9 +197,9 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
             if grp != fam:
                 continue
             b = GraphBatch.from_graph(g)
-            hist = b.agent_history.clone().requires_grad_(True)
-            static = b.agent_static.clone().requires_grad_(True)
-            b = dataclasses.replace(b, agent_history=hist, agent_static=static)
+            hist = b.agents.history.clone().requires_grad_(True)
+            static = b.agents.static.clone().requires_grad_(True)
+            b = dataclasses.replace(b, agents=b.agents.replace(history=hist, static=static))
             track = g.agents.track_index
             ego = int(np.flatnonzero(track == p.ego)[0])
             key = np.flatnonzero(track == p.key_agent)

@@ -12,12 +12,12 @@ import numpy as np
 from scenegraph.graph import (
     FUTURE_STEPS,
     HISTORY_STEPS,
-    AgentNodes,
     EdgeKind,
-    LaneNodes,
+    NodeSet,
     Relation,
     SceneGraph,
 )
+from scenegraph.schema import SCHEMA
 
 
 def empty_relation(src: str, dst: str, num_dst: int) -> Relation:
@@ -72,7 +72,8 @@ def make_graph(
     a_scene = np.zeros(na, np.int32) if agent_scene is None else np.asarray(agent_scene, np.int32)
     l_scene = np.zeros(nl, np.int32) if lane_scene is None else np.asarray(lane_scene, np.int32)
     ns = int(max(a_scene.max(initial=0), l_scene.max(initial=0))) + 1
-    agents = AgentNodes(
+    agents = NodeSet.of(
+        SCHEMA.agents,
         history=np.zeros((na, HISTORY_STEPS, 7), np.float32),
         static=np.tile(np.array([[4.5, 2.0, 1.6]], np.float32), (na, 1)),
         object_type=np.ones(na, np.int8),
@@ -85,7 +86,8 @@ def make_graph(
         object_id=np.arange(na, dtype=np.int64) + 100,
         track_index=np.arange(na, dtype=np.int32),
     )
-    lanes = LaneNodes(
+    lanes = NodeSet.of(
+        SCHEMA.lanes,
         points=points,
         pose=lp,
         lane_type=np.full(nl, 2, np.int8),

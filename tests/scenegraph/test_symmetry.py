@@ -3,15 +3,13 @@ edge feature unchanged (to 1e-4), and the edge sets identical."""
 
 from __future__ import annotations
 
-from dataclasses import fields
-
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scenegraph.build import build_scene_graph
 from scenegraph.config import GraphConfig
 from scenegraph.geometry import wrap_angle
-from scenegraph.graph import AgentNodes, LaneNodes, SceneGraph
+from scenegraph.graph import SceneGraph
 from sg_scenes import load_real, random_scenario, synthetic, transform_scenario
 
 CFG = GraphConfig(radius=30.0, strategy="OFF")
@@ -22,8 +20,8 @@ transforms = st.tuples(
 
 
 def assert_same(a: SceneGraph, b: SceneGraph, angle: float, tx: float, ty: float) -> None:
-    for cls, na, nb in ((AgentNodes, a.agents, b.agents), (LaneNodes, a.lanes, b.lanes)):
-        for f in fields(cls):
+    for na, nb in ((a.agents, b.agents), (a.lanes, b.lanes)):
+        for f in na.spec.fields:
             va, vb = getattr(na, f.name), getattr(nb, f.name)
             if f.name == "pose":
                 c, s = np.cos(angle), np.sin(angle)
@@ -33,7 +31,7 @@ def assert_same(a: SceneGraph, b: SceneGraph, angle: float, tx: float, ty: float
                 dth = wrap_angle(vb[:, 2] - va[:, 2] - angle)
                 np.testing.assert_allclose(dth, 0.0, atol=1e-4)
             else:
-                np.testing.assert_allclose(vb, va, atol=1e-4, err_msg=f"{cls.__name__}.{f.name}")
+                np.testing.assert_allclose(vb, va, atol=1e-4, err_msg=f"{na.spec.name}.{f.name}")
     for name, ra in a.relations.items():
         rb = b.relations[name]
         np.testing.assert_array_equal(ra.indptr, rb.indptr, err_msg=name)

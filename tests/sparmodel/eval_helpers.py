@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scenegraph.graph import RELATIONS, AgentNodes, LaneNodes, Relation, SceneGraph
+from scenegraph.graph import RELATIONS, NodeSet, Relation, SceneGraph
+from scenegraph.schema import SCHEMA
 from womd_io.scenario import Scenario, SignalStates, Tracks
 
 T = 91
@@ -88,7 +89,8 @@ def graph_from_scenario(scn: Scenario) -> SceneGraph:
     hist[:, :, 6] = tr.valid[idx, : CUR + 1]
     fx = tr.center_x[idx, CUR + 1 :] - pose[:, :1]
     fy = tr.center_y[idx, CUR + 1 :] - pose[:, 1:2]
-    agents = AgentNodes(
+    agents = NodeSet.of(
+        SCHEMA.agents,
         history=hist,
         static=np.stack([tr.length[idx, CUR], tr.width[idx, CUR], tr.height[idx, CUR]], -1),
         object_type=tr.object_type[idx],
@@ -101,7 +103,8 @@ def graph_from_scenario(scn: Scenario) -> SceneGraph:
         object_id=tr.object_id[idx],
         track_index=idx.astype(np.int32),
     )
-    lanes = LaneNodes(
+    lanes = NodeSet.of(
+        SCHEMA.lanes,
         points=np.zeros((0, 11, 2), np.float32),
         pose=np.zeros((0, 3)),
         lane_type=np.zeros(0, np.int8),
@@ -166,7 +169,7 @@ class ConstantVelocityModule(torch.nn.Module):
     def forward(self, batch):
         from sparmodel.model import ModelOutput
 
-        v = batch.agent_history[:, -1, 2:4]  # [Na, 2] agent frame
+        v = batch.agents.history[:, -1, 2:4]  # [Na, 2] agent frame
         t = torch.arange(1, 81, dtype=torch.float32) * 0.1
         traj = (v[:, None, :] * t[None, :, None])[:, None].repeat(1, 6, 1, 1) + self.w
         logits = torch.tensor([2.0, 0, 0, 0, 0, 0]).repeat(v.shape[0], 1)

@@ -12,12 +12,12 @@ import numpy as np
 from scenegraph.graph import (
     FUTURE_STEPS,
     HISTORY_STEPS,
-    AgentNodes,
     EdgeKind,
-    LaneNodes,
+    NodeSet,
     Relation,
     SceneGraph,
 )
+from scenegraph.schema import SCHEMA
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -102,7 +102,8 @@ def random_graph(
     apose = np.column_stack(
         [rng.uniform(-60, 60, (na, 2)) + offset, rng.uniform(-np.pi, np.pi, na)]
     ).astype(np.float64)
-    agents = AgentNodes(
+    agents = NodeSet.of(
+        SCHEMA.agents,
         history=hist,
         static=np.column_stack(
             [rng.uniform(0.5, 5, na), rng.uniform(0.5, 2.5, na), rng.uniform(1, 2, na)]
@@ -123,7 +124,8 @@ def random_graph(
     lpose = np.column_stack(
         [rng.uniform(-80, 80, (nl, 2)) + offset, rng.uniform(-np.pi, np.pi, nl)]
     ).astype(np.float64)
-    lanes = LaneNodes(
+    lanes = NodeSet.of(
+        SCHEMA.lanes,
         points=pts,
         pose=lpose,
         lane_type=rng.integers(0, 4, nl).astype(np.int8),
@@ -209,7 +211,7 @@ def permute_agents(g: SceneGraph, perm: np.ndarray) -> SceneGraph:
     na = a.num_nodes
     inv = np.empty_like(perm)
     inv[perm] = np.arange(na)
-    agents = AgentNodes(**{k: getattr(a, k)[perm] for k in a.__dataclass_fields__})
+    agents = NodeSet(a.spec, {k: v[perm] for k, v in a.arrays.items()})
     rels = dict(g.relations)
     rels["A2L"] = _permute_relation(g.relations["A2L"], inv, None, g.lanes.num_nodes)
     rels["L2A"] = _permute_relation(g.relations["L2A"], None, perm, na)
@@ -241,17 +243,11 @@ def transform_poses(g: SceneGraph, angle: float, shift: tuple[float, float]) -> 
     rels = {}
     for name, rel in g.relations.items():
         attr = edge_attr(poses[rel.src], poses[rel.dst], rel.indices, rel.targets())
-        rels[name] = Relation(
-            rel.src, rel.dst, rel.indptr, rel.indices, rel.kind, attr.reshape(-1, 4)
-        )
-    fields = {k: getattr(g.agents, k) for k in g.agents.__dataclass_fields__}
-    fields["pose"] = ap
-    lfields = {k: getattr(g.lanes, k) for k in g.lanes.__dataclass_fields__}
-    lfields["pose"] = lp
+        rels[name] = rel.replace(attr=attr.reshape(-1, 4))
     return SceneGraph(
         scenario_ids=g.scenario_ids,
-        agents=AgentNodes(**fields),
-        lanes=LaneNodes(**lfields),
+        agents=g.agents.replace(pose=ap),
+        lanes=g.lanes.replace(pose=lp),
         relations=rels,
         agent_scene=g.agent_scene,
         lane_scene=g.lane_scene,

@@ -16,9 +16,10 @@ def test_from_graph_types_shapes_and_csr_order():
     g = collate([random_graph(1), random_graph(2, num_agents=5)])
     b = GraphBatch.from_graph(g)
     na, nl = g.agents.num_nodes, g.lanes.num_nodes
-    assert b.agent_history.shape == (na, 11, 7) and b.agent_history.dtype == torch.float32
-    assert b.future.shape == (na, 80, 2) and b.future_valid.dtype == torch.bool
-    assert b.agent_pose.dtype == torch.float64 and b.lane_points.shape == (nl, 11, 2)
+    a = b.agents
+    assert a.history.shape == (na, 11, 7) and a.history.dtype == torch.float32
+    assert a.future.shape == (na, 80, 2) and a.future_valid.dtype == torch.bool
+    assert a.pose.dtype == torch.float64 and b.lanes.points.shape == (nl, 11, 2)
     assert b.agent_scene.tolist() == g.agent_scene.tolist() and b.num_scenes == 2
     for name, es in b.edges.items():
         rel = g.relations[name]
@@ -42,6 +43,6 @@ def test_from_graph_errors_name_the_field():
     del rels["A2A"]
     with pytest.raises(ValueError, match="relation 'A2A' missing"):
         GraphBatch.from_graph(dataclasses.replace(g, relations=rels))
-    bad = dataclasses.replace(g.relations["L2A"], indices=g.relations["L2A"].indices + 1000)
+    bad = g.relations["L2A"].replace(indices=g.relations["L2A"].indices + 1000)
     with pytest.raises(ValueError, match="L2A source index"):
         GraphBatch.from_graph(dataclasses.replace(g, relations={**g.relations, "L2A": bad}))

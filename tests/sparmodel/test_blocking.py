@@ -119,13 +119,14 @@ def test_blocked_attention_equals_unblocked_with_gradients():
 def test_blocked_model_equals_unblocked_forward_and_backward():
     g = collate([random_graph(1), random_graph(2), random_graph(3)])
     b = GraphBatch.from_graph(g)
-    assert b.edges["L2A"].num_edges > 40 and b.lane_points.shape[0] > 10
+    assert b.edges["L2A"].num_edges > 40 and b.lanes.points.shape[0] > 10
     torch.manual_seed(0)
     model = SparSceneModel(ModelConfig.preset("tiny", mode_scores=True)).double()
-    for f in ("agent_history", "agent_static", "lane_points", "lane_speed_limit"):
-        setattr(b, f, getattr(b, f).double())
+    for nodes, f in (("agents", "history"), ("agents", "static"), ("lanes", "points"),
+                     ("lanes", "speed_limit_mph")):  # fmt: skip
+        getattr(b, nodes).tensors[f] = getattr(b, nodes).tensors[f].double()
     for es in b.edges.values():
-        es.attr = es.attr.double()
+        es.tensors["attr"] = es.attr.double()
 
     def run(blocking):
         model.blocking = blocking

@@ -35,7 +35,7 @@ import torch
 from graph_factory import make_relation, random_graph
 from scenegraph.collate import collate
 from scenegraph.graph import SceneGraph
-from sparmodel.batch import EdgeSet, GraphBatch
+from sparmodel.batch import GraphBatch, map_tensors
 from sparmodel.blocking import Blocking
 from sparmodel.config import VARIANTS, ModelConfig
 from sparmodel.model import SparSceneModel
@@ -116,14 +116,7 @@ def _float64(b: GraphBatch) -> GraphBatch:
     def cast(x: torch.Tensor) -> torch.Tensor:
         return x.double() if x.is_floating_point() else x
 
-    kwargs = {f.name: getattr(b, f.name) for f in dataclasses.fields(b)}
-    for name, value in kwargs.items():
-        if isinstance(value, torch.Tensor):
-            kwargs[name] = cast(value)
-    kwargs["edges"] = {
-        k: EdgeSet(e.edge_index, e.ptr, e.kind, cast(e.attr)) for k, e in b.edges.items()
-    }
-    return GraphBatch(**kwargs)  # type: ignore[arg-type]
+    return map_tensors(cast, b)
 
 
 def observed_reach(model: SparSceneModel, g: SceneGraph, kind: str, blocking: Blocking):
@@ -149,8 +142,9 @@ def _model(variant: str, trained: bool, g: SceneGraph) -> SparSceneModel:
         batch = GraphBatch.from_graph(collate([g, random_graph(4, num_agents=8, num_lanes=9)]))
         opt = make_optimizer(model, lr=1e-2)
         for _ in range(4):
-            train_step(model, dataclasses.replace(batch, future=batch.future[:, :12],
-                                                  future_valid=batch.future_valid[:, :12]), opt)  # fmt: skip
+            a = batch.agents
+            short = a.replace(future=a.future[:, :12], future_valid=a.future_valid[:, :12])
+            train_step(model, dataclasses.replace(batch, agents=short), opt)
     model.eval()
     return model.double()
 

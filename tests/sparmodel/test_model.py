@@ -75,13 +75,13 @@ def test_type_routing_uses_the_type_decoder():
             p.add_(0.5)
     after = model(b).trajectories.detach()
     changed = (before - after).abs().flatten(1).amax(1) > 0
-    assert torch.equal(changed, b.agent_type == 2)
+    assert torch.equal(changed, b.agents.object_type == 2)
     with torch.no_grad():
         for p in model.decoders["vehicle"].parameters():
             p.add_(0.5)
     after2 = model(b).trajectories.detach()
     changed_v = (after - after2).abs().flatten(1).amax(1) > 0
-    assert torch.equal(changed_v, torch.isin(b.agent_type, torch.tensor([0, 1, 4])))
+    assert torch.equal(changed_v, torch.isin(b.agents.object_type, torch.tensor([0, 1, 4])))
     assert DECODER_NAMES == ("vehicle", "pedestrian", "cyclist")
 
 
@@ -154,7 +154,7 @@ def test_decoder_plan_from_the_batch_spares_nonzero_and_changes_nothing(monkeypa
 
     g = collate([random_graph(6), random_graph(7)])
     b = GraphBatch.from_graph(g)
-    types = b.agent_type.numpy()
+    types = b.agents.object_type.numpy()
     assert b.decoder_counts is not None and b.decoder_order is not None
     assert sum(b.decoder_counts) == b.num_agents and len(set(types.tolist())) > 1
     model = _model(mode_scores=True)

@@ -26,8 +26,9 @@ import numpy as np
 import numpy.typing as npt
 from womd_io.scenario import Scenario
 
-from scenegraph.graph import AgentNodes
+from scenegraph.graph import NodeSet
 from scenegraph.scene_input import SceneInput
+from scenegraph.schema import SCHEMA
 
 F64 = npt.NDArray[np.float64]
 
@@ -44,8 +45,8 @@ def _window(a: npt.NDArray[np.generic], start: int, stop: int, fill: object) -> 
 
 def build_agents(
     scn: Scenario | SceneInput, history_steps: int = 11, future_steps: int = 80
-) -> AgentNodes:
-    """Agent nodes of ``scn`` (shapes in :class:`scenegraph.graph.AgentNodes`).
+) -> NodeSet:
+    """Agent nodes of ``scn`` (fields: :data:`scenegraph.schema.AGENT_FIELDS`).
 
     Raises ``ValueError`` naming the scenario, track and field when a valid state holds NaN
     or inf, or when ``current_time_index`` is outside the tracks' steps.
@@ -128,16 +129,19 @@ def build_agents(
     to_predict = np.isin(keep, ttp)
     is_sdc = keep == int(scn.sdc_track_index)
     pose = np.stack([x0, y0, th0], axis=-1).reshape(n, 3)
-    return AgentNodes(
-        history=history.reshape(n, history_steps, 7),
-        static=static,
-        object_type=np.asarray(tr.object_type, np.int8)[keep],
-        pose=pose.astype(np.float64),
-        future=future.reshape(n, future_steps, 2),
-        future_valid=fv.reshape(n, future_steps),
-        visible=visible,
-        to_predict=to_predict,
-        is_sdc=is_sdc,
-        object_id=np.asarray(tr.object_id, np.int64)[keep],
-        track_index=keep.astype(np.int32),
+    return NodeSet(
+        SCHEMA.agents,
+        {
+            "history": history.reshape(n, history_steps, 7),
+            "static": static,
+            "object_type": np.asarray(tr.object_type, np.int8)[keep],
+            "pose": pose.astype(np.float64),
+            "future": future.reshape(n, future_steps, 2),
+            "future_valid": fv.reshape(n, future_steps),
+            "visible": visible,
+            "to_predict": to_predict,
+            "is_sdc": is_sdc,
+            "object_id": np.asarray(tr.object_id, np.int64)[keep],
+            "track_index": keep.astype(np.int32),
+        },
     )

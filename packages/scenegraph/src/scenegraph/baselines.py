@@ -69,10 +69,10 @@ def _relation(
     indptr, indices, kind = csr_from_pairs(dst, src, num_dst, int(src_pose.shape[0]))
     rows = np.repeat(np.arange(num_dst, dtype=np.int64), np.diff(indptr))
     return Relation(
-        src=src_name,
-        dst=dst_name,
-        indptr=indptr,
-        indices=indices,
+        src_name,
+        dst_name,
+        indptr,
+        indices,
         kind=np.full(indices.shape[0], int(EdgeKind.NONE), dtype=np.int8),
         attr=edge_attr(src_pose, dst_pose, indices, rows),
     )

@@ -22,11 +22,12 @@ from scenegraph.agents import build_agents
 from scenegraph.config import GraphConfig
 from scenegraph.csr import csr_from_pairs
 from scenegraph.geometry import edge_attr
-from scenegraph.graph import EdgeKind, LaneNodes, Relation, SceneGraph
+from scenegraph.graph import EdgeKind, NodeSet, Relation, SceneGraph
 from scenegraph.kdtree import align_agents, lane_query_points
 from scenegraph.lanes import build_pieces, concat_polylines, fill_degenerate_headings
 from scenegraph.reach import expand, reach_matrix
 from scenegraph.scene_input import SceneInput
+from scenegraph.schema import SCHEMA
 from scenegraph.topology import build_topology
 
 I64 = npt.NDArray[np.int64]
@@ -45,10 +46,10 @@ def _relation(
     rows = np.repeat(np.arange(indptr.shape[0] - 1, dtype=np.int64), np.diff(indptr))
     k = np.zeros(indices.shape[0], np.int8) if kind is None else kind.astype(np.int8)
     return Relation(
-        src=src,
-        dst=dst,
-        indptr=indptr.astype(np.int64),
-        indices=indices.astype(np.int64),
+        src,
+        dst,
+        indptr.astype(np.int64),
+        indices.astype(np.int64),
         kind=k,
         attr=edge_attr(src_pose, dst_pose, indices, rows),
     )
@@ -100,17 +101,20 @@ def build_scene_graph(
     src_lane = pieces.lane
 
     fid = poly.feature_id
-    lanes = LaneNodes(
-        points=pieces.local.reshape(nl, cfg.lane_points, 2),
-        pose=pieces.pose.reshape(nl, 3),
-        lane_type=lane_cols.lane_type.astype(np.int8)[src_lane],
-        speed_limit_mph=lane_cols.speed_limit_mph.astype(np.float32)[src_lane],
-        interpolating=lane_cols.interpolating.astype(np.bool_)[src_lane],
-        signal_state=_lane_signals(scene, fid)[src_lane],
-        stop_sign=np.isin(fid, scene.stop_sign_lanes)[src_lane],
-        feature_id=fid[src_lane],
-        piece=pieces.piece.astype(np.int32),
-        length=pieces.length.astype(np.float32),
+    lanes = NodeSet(
+        SCHEMA.lanes,
+        {
+            "points": pieces.local.reshape(nl, cfg.lane_points, 2),
+            "pose": pieces.pose.reshape(nl, 3),
+            "lane_type": lane_cols.lane_type.astype(np.int8)[src_lane],
+            "speed_limit_mph": lane_cols.speed_limit_mph.astype(np.float32)[src_lane],
+            "interpolating": lane_cols.interpolating.astype(np.bool_)[src_lane],
+            "signal_state": _lane_signals(scene, fid)[src_lane],
+            "stop_sign": np.isin(fid, scene.stop_sign_lanes)[src_lane],
+            "feature_id": fid[src_lane],
+            "piece": pieces.piece.astype(np.int32),
+            "length": pieces.length.astype(np.float32),
+        },
     )
 
     pts, pt_node = lane_query_points(poly, pieces)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shlex
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,18 +48,19 @@ from scenegraph.cache_build import (
     same_files,
     write_shard,
 )
-from scenegraph.cache_checks import CacheError, SceneCounts, check_scene, read_sealed
+from scenegraph.cache_checks import CacheError, SceneCounts, check_graph, check_scene, read_sealed
 from scenegraph.cache_schema import (
     FORMAT_NAME,
     MANIFEST,
     SCHEMA_VERSION,
-    _tails,
     batch_to_graph,
     cache_schema,
+    cache_shapes,
     graph_to_batch,
 )
-from scenegraph.config import GraphConfig
+from scenegraph.config import PRESETS, GraphConfig
 from scenegraph.graph import RELATIONS, SceneGraph
+from scenegraph.schema import SCHEMA, GraphSchema
 
 log = logging.getLogger("scenegraph.cache")
 
@@ -68,7 +70,8 @@ class GraphCache(Sequence[SceneGraph]):
 
     Shard files are memory-mapped lazily on first access; the object pickles without its
     open files (safe for DataLoader workers). ``skipped``: ``(shard file, reason)`` of the
-    shards left out by ``open_cache(..., allow_partial=True)``.
+    shards left out by ``open_cache(..., allow_partial=True)``; ``schema``: the layout the
+    scenes are read with (:data:`scenegraph.schema.SCHEMA` unless given).
     """
 
     def __init__(
@@ -77,8 +80,10 @@ class GraphCache(Sequence[SceneGraph]):
         manifest: dict[str, Any],
         sidecars: list[dict[str, Any]],
         skipped: Sequence[tuple[str, str]] = (),
+        schema: GraphSchema = SCHEMA,
     ):
         self.path = path
+        self.schema = schema
         self.manifest = manifest
         self.config = GraphConfig.from_dict(manifest["config"])
         self.skipped: tuple[tuple[str, str], ...] = tuple(skipped)
@@ -93,7 +98,7 @@ class GraphCache(Sequence[SceneGraph]):
             r: np.array([e for s in sidecars for e in s["num_edges"][r]], dtype=np.int64)
             for r in RELATIONS
         }
-        self._shapes = {k: tuple(v) for k, v in _tails(self.config).items()}
+        self._shapes = cache_shapes(self.config, schema)
         self._readers: dict[int, ipc.RecordBatchFileReader] = {}
 
     def __getstate__(self) -> dict[str, Any]:
@@ -141,8 +146,10 @@ class GraphCache(Sequence[SceneGraph]):
             batch = self._reader(shard).get_batch(row)
         except (pa.ArrowException, OSError) as exc:
             raise CacheError(f"{where}: unreadable record batch ({exc}) (corrupt)") from None
-        check_scene(batch, self._shapes, self._counts(i), where)
-        return batch_to_graph(batch, self._shapes)
+        check_scene(batch, self._shapes, self._counts(i), where, self.schema)
+        g = batch_to_graph(batch, self._shapes, self.schema)
+        check_graph(g, where, self.config, self.schema)
+        return g
 
     def by_id(self, scenario_id: str) -> SceneGraph:
         try:
@@ -201,13 +208,39 @@ def read_manifest(cache: Path) -> dict[str, Any]:
     if raw.get("schema_version") != SCHEMA_VERSION:
         raise CacheError(
             f"{cache}: schema version {raw.get('schema_version')} but this scenegraph reads "
-            f"version {SCHEMA_VERSION}; rebuild the cache with `scenegraph build`"
+            f"version {SCHEMA_VERSION}; rebuild the cache with `{rebuild_command(cache, raw)}`"
         )
     return read_sealed(path)
 
 
+def rebuild_command(cache: Path, manifest: dict[str, Any]) -> str:
+    """The ``scenegraph build`` command line that rebuilds ``cache`` from its recorded sources
+    and config (``SRC`` where the manifest does not say; build options beyond the command's
+    flags, such as ``lane_points``, keep their defaults)."""
+    src = manifest.get("source_input") or manifest.get("source_root") or "SRC"
+    flags = ""
+    try:
+        cfg = GraphConfig.from_dict(manifest["config"])
+    except (KeyError, TypeError, ValueError):
+        cfg = None
+    if cfg is not None:
+        named = [n for n, p in sorted(PRESETS.items()) if p == cfg]
+        if named:
+            flags = f" --preset {named[0]}"
+        else:
+            flags = f" --radius {cfg.radius:g} --strategy {shlex.quote(cfg.strategy or '-')}"
+            if cfg.max_lane_length is not None:
+                flags += f" --max-lane-length {cfg.max_lane_length:g}"
+    return f"scenegraph build {shlex.quote(str(src))} --out {shlex.quote(str(cache.parent))}{flags}"
+
+
 def load_shard(
-    cache: Path, fname: str, manifest: dict[str, Any], k: int, verify: bool
+    cache: Path,
+    fname: str,
+    manifest: dict[str, Any],
+    k: int,
+    verify: bool,
+    schema: GraphSchema = SCHEMA,
 ) -> dict[str, Any]:
     """The sidecar of shard ``k`` once the shard passed the open-time checks (else CacheError)."""
     side_path = cache / Path(fname).with_suffix(".json")
@@ -238,7 +271,7 @@ def load_shard(
     if reader.num_record_batches != n:
         raise CacheError(f"{arrow}: {reader.num_record_batches} scenes, its sidecar says {n}")
     config = GraphConfig.from_dict(manifest["config"])
-    if not reader.schema.equals(cache_schema(config), check_metadata=True):
+    if not reader.schema.equals(cache_schema(config, schema), check_metadata=True):
         raise CacheError(f"{arrow}: its schema is not the cache schema of {cache / MANIFEST}")
     return side
 
@@ -281,6 +314,7 @@ def open_cache(
     *,
     verify: bool = False,
     allow_partial: bool = False,
+    schema: GraphSchema = SCHEMA,
 ) -> GraphCache:
     """Open a cache directory (or the directory holding one cache per config).
 
@@ -291,6 +325,8 @@ def open_cache(
     without that check. ``verify``: also check every shard's CRC-32C (reads every byte; cost in
     ``docs/formats.md``). A shard that is not built, corrupt or stale raises, or with
     ``allow_partial`` is left out, logged as a warning and listed in ``GraphCache.skipped``.
+    ``schema``: the layout the shards must have (a layout with extra fields,
+    :meth:`scenegraph.schema.GraphSchema.with_fields`, reads caches written with it).
     """
     cache = _resolve_cache_dir(Path(path), config)
     manifest = read_manifest(cache)
@@ -306,7 +342,7 @@ def open_cache(
     skipped: list[tuple[str, str]] = []
     for k, fname in enumerate(manifest["shards"]):
         try:
-            sidecars.append(load_shard(cache, fname, manifest, k, verify))
+            sidecars.append(load_shard(cache, fname, manifest, k, verify, schema))
         except CacheError as exc:
             if not allow_partial:
                 raise
@@ -331,7 +367,7 @@ def open_cache(
         listing = "; ".join(f"{f}: {why}" for f, why in skipped)
         log.warning("%s: serving %d of %d shards, skipped %s", cache, len(sidecars),
                     len(manifest["shards"]), listing)  # fmt: skip
-    return GraphCache(cache, manifest, sidecars, skipped)
+    return GraphCache(cache, manifest, sidecars, skipped, schema)
 
 
 __all__ = [
@@ -351,5 +387,6 @@ __all__ = [
     "open_cache",
     "open_shard_file",
     "read_manifest",
+    "rebuild_command",
     "write_shard",
 ]

@@ -37,6 +37,7 @@ from scenegraph.cache_schema import (
 )
 from scenegraph.config import GraphConfig
 from scenegraph.graph import RELATIONS, SceneGraph
+from scenegraph.schema import SCHEMA, GraphSchema
 
 
 class OnError(StrEnum):
@@ -259,15 +260,18 @@ class ShardWrite:
             self.num_edges[rel].append(int(g.relations[rel].indices.shape[0]))
 
 
-def write_shard(graphs: Iterable[SceneGraph], path: Path, config: GraphConfig) -> ShardWrite:
+def write_shard(
+    graphs: Iterable[SceneGraph], path: Path, config: GraphConfig, layout: GraphSchema = SCHEMA
+) -> ShardWrite:
     """Write graphs to one Arrow IPC file atomically; returns ids, counts and the file record
-    (``{"file", "bytes", "crc32c"}``, taken from the complete file before it is renamed)."""
-    schema = cache_schema(config)
+    (``{"file", "bytes", "crc32c"}``, taken from the complete file before it is renamed).
+    ``layout``: the graphs' schema (:data:`scenegraph.schema.SCHEMA` unless extended)."""
+    schema = cache_schema(config, layout)
     out = ShardWrite()
     with _writing(path), atomic_path(path, suffix="") as tmp:
         with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, schema) as writer:
             for g in graphs:
-                writer.write_batch(graph_to_batch(g, schema))
+                writer.write_batch(graph_to_batch(g, schema, layout))
                 out.add(g)
         out.record = {"file": path.name, "bytes": tmp.stat().st_size, "crc32c": crc32c_file(tmp)}
     return out

@@ -3,13 +3,15 @@
 * :func:`seal` / :func:`read_sealed`: a sidecar or manifest carries the CRC-32C of its own
   canonical JSON (``"seal"``), so a flipped byte that still parses as JSON (a digit of a count,
   a letter of a scenario id) is caught as surely as broken JSON.
-* :func:`check_scene`: the cheap structural check every scene read runs before its arrays are
-  used: Arrow validation of the single-row batch, the sidecar's id and node counts, every
-  column's length, and per relation ``indptr`` (over receivers) starting at 0, non-decreasing,
-  ending at the edge count recorded in the sidecar, and ``indices`` inside the sender node set. A corrupt
-  shard therefore raises :class:`CacheError` naming the file and scene, never an out-of-range
-  index deep inside a model. Float payloads are covered only by the CRC-32C
-  (``open_cache(..., verify=True)``, ``scenegraph verify``).
+* :func:`check_scene` and :func:`check_graph`: the cheap structural check every scene read runs
+  before its arrays are used: Arrow validation of the single-row batch, the sidecar's id and
+  node and edge counts, every column's length (from the schema), then, on the converted graph,
+  :meth:`~scenegraph.graph.SceneGraph.validate` with ``structure_only``: dtypes and shapes, per
+  relation ``indptr`` (over receivers) starting at 0, non-decreasing, ending at the edge count,
+  and ``indices`` inside the sender node set. A corrupt shard therefore raises
+  :class:`CacheError` naming the file and scene, never an out-of-range index deep inside a
+  model. Float payloads are covered only by the CRC-32C (``open_cache(..., verify=True)``,
+  ``scenegraph verify``).
 """
 
 from __future__ import annotations
@@ -20,12 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pyarrow as pa
 from womd_io.errors import ExitCode, IntegrityError
 from womd_io.integrity import Crc32c, read_json, write_json
 
-from scenegraph.graph import RELATIONS
+from scenegraph.config import GraphConfig
+from scenegraph.graph import GraphInvariantError, SceneGraph
+from scenegraph.schema import SCHEMA, GraphSchema, Lead
 
 SEAL = "seal"
 
@@ -85,26 +88,22 @@ def _fail(where: str, what: str) -> CacheError:
     return CacheError(f"{where}: {what} (corrupt; rebuild with `scenegraph build`)")
 
 
-def _flat(col: pa.Array) -> np.ndarray:
-    # the reader takes a single-row list column's whole child array (scenegraph.cache_schema),
-    # so its length, checked below, is what matters, not the list offsets
-    return col.values.to_numpy(zero_copy_only=True)  # type: ignore[no-any-return]
-
-
 def _check_lengths(
     cols: dict[str, pa.Array],
     shapes: dict[str, tuple[int, ...]],
     counts: SceneCounts,
     where: str,
+    schema: GraphSchema,
 ) -> None:
-    nodes = {"agent": counts.num_agents, "lane": counts.num_lanes}
-    for name, tail in shapes.items():
-        prefix, field = name.split(".", 1)
-        lead = nodes[prefix] if prefix in nodes else None
-        if lead is None:  # a relation column
-            dst = RELATIONS[prefix][1]  # CSR over receivers: indptr [N_dst + 1]
-            lead = nodes[dst] + 1 if field == "indptr" else counts.num_edges[prefix]
-        want = lead * math.prod(tail)
+    nodes = {schema.agents.name: counts.num_agents, schema.lanes.name: counts.num_lanes}
+    for name, owner, f in schema.columns():
+        if f.lead is Lead.NODES:
+            lead = nodes[owner]
+        elif f.lead is Lead.ROW_POINTERS:  # CSR over receivers: indptr [N_dst + 1]
+            lead = nodes[schema.relation(owner).dst] + 1
+        else:
+            lead = counts.num_edges[owner]
+        want = lead * math.prod(shapes[name])
         got = len(cols[name].values)
         if got != want:
             raise _fail(where, f"column {name} holds {got} values, expected {want}")
@@ -115,11 +114,14 @@ def check_scene(
     shapes: dict[str, tuple[int, ...]],
     counts: SceneCounts,
     where: str,
+    schema: GraphSchema = SCHEMA,
 ) -> None:
-    """Raise :class:`CacheError` (naming ``where``) unless ``batch`` is a sound scene.
+    """Raise :class:`CacheError` (naming ``where``) unless ``batch`` can be read as a scene.
 
-    ``shapes``: trailing shape of every column (``scenegraph.cache`` schema); ``counts``: the
-    sidecar's record of this scene. Cost: O(edges), vectorised (no per-edge Python).
+    ``shapes``: trailing shape of every column (``scenegraph.cache_schema.cache_shapes``);
+    ``counts``: the sidecar's record of this scene. Arrow validity, id, node counts and every
+    column's length (so the arrays reshape); the graph itself is checked by
+    :func:`check_graph` after the conversion.
     """
     try:
         batch.validate(full=True)
@@ -135,21 +137,27 @@ def check_scene(
         got = cols[key][0].as_py()
         if got != want:
             raise _fail(where, f"{key} {got}, its sidecar says {want}")
-    _check_lengths(cols, shapes, counts, where)
-    nodes = {"agent": counts.num_agents, "lane": counts.num_lanes}
-    for rel, (src, _) in RELATIONS.items():
-        indptr = _flat(cols[f"{rel}.indptr"])
-        indices = _flat(cols[f"{rel}.indices"])
-        if indptr[0] != 0 or indptr[-1] != indices.shape[0] or np.any(np.diff(indptr) < 0):
-            raise _fail(
-                where, f"{rel}.indptr is not a CSR row pointer over {indices.shape[0]} edges"
-            )
-        if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= nodes[src]):
-            raise _fail(
-                where,
-                f"{rel}.indices outside [0, {nodes[src]}) "
-                f"(min {int(indices.min())}, max {int(indices.max())})",
-            )
+    _check_lengths(cols, shapes, counts, where, schema)
 
 
-__all__ = ["CacheError", "SceneCounts", "check_scene", "read_sealed", "seal", "write_sealed"]
+def check_graph(
+    g: SceneGraph, where: str, config: GraphConfig, schema: GraphSchema = SCHEMA
+) -> None:
+    """:meth:`SceneGraph.validate` (structure: dtypes, shapes, CSR pointers, sender ranges) as a
+    :class:`CacheError` naming ``where``, so a corrupt shard never reaches a model as an
+    out-of-range index. Cost: O(nodes + edges), vectorised."""
+    try:
+        g.validate(config, schema, structure_only=True)
+    except GraphInvariantError as exc:
+        raise _fail(where, exc.detail) from None
+
+
+__all__ = [
+    "CacheError",
+    "SceneCounts",
+    "check_graph",
+    "check_scene",
+    "read_sealed",
+    "seal",
+    "write_sealed",
+]

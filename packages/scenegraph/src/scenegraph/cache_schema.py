@@ -1,110 +1,71 @@
 """The Arrow schema of a graph-cache shard and the conversion of one scene to and from a row.
 
-Every scene is one single-row record batch of a fixed schema (:data:`SCHEMA_VERSION`): list
-columns of flat primitive values (``agent.history``, ``lane.points``, ``A2A.indices``, ...),
-reshaped on read by the trailing shapes stored in the schema metadata. No pickle: reading needs
-pyarrow and numpy only and never runs code. Reads are zero-copy views into the memory-mapped
-file (read-only arrays), except the CSR ``indptr``/``indices``, which are stored as int32 and
-widened to the int64 of :class:`~scenegraph.graph.Relation` on read, and bool fields, stored as
-uint8 and viewed as bool.
+Every scene is one single-row record batch of a fixed schema (:data:`SCHEMA_VERSION`): after
+``scenario_id``, ``num_agents`` and ``num_lanes``, one list column of flat primitive values per
+field of :mod:`scenegraph.schema`, named ``<node set>.<field>`` (``agent.history``,
+``lane.points``) and ``<relation>.<field>`` (``A2A.indptr``, ``A2A.indices``, ``A2A.kind``,
+``A2A.attr``), in schema order. The columns, their Arrow types and the trailing shapes all
+follow from the :class:`~scenegraph.schema.GraphSchema`; the schema metadata records the shapes
+and each column's dtype and meaning, so a reader in any framework can reshape without our code.
+No pickle: reading needs pyarrow and numpy only and never runs code. Reads are zero-copy views
+into the memory-mapped file (read-only arrays), except fields whose stored dtype differs
+(``Field.stored``): the CSR ``indptr``/``indices``, stored as int32 and widened to int64, and
+bools, stored as uint8 and viewed as bool.
 """
 
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from scenegraph.cache_checks import CacheError
 from scenegraph.config import GraphConfig
-from scenegraph.graph import RELATIONS, AgentNodes, LaneNodes, Relation, SceneGraph
+from scenegraph.graph import NodeSet, Relation, SceneGraph
+from scenegraph.schema import CSR_FIELDS, SCHEMA, Field, GraphSchema
 
 #: version of the shard schema and of the sidecar/manifest layout (2: CRC-32C records, seals,
-#: per-scene edge counts, skipped scenes)
-SCHEMA_VERSION = 2
+#: per-scene edge counts, skipped scenes; 3: the columns follow scenegraph.schema, whose
+#: layout the metadata records)
+SCHEMA_VERSION = 3
 FORMAT_NAME = "scenegraph-cache"
 MANIFEST = "manifest.json"
 
 
-# (column, arrow value type, numpy storage dtype); bools are stored as uint8
-_AGENT_TYPES: dict[str, tuple[pa.DataType, type]] = {
-    "history": (pa.float32(), np.float32),
-    "static": (pa.float32(), np.float32),
-    "object_type": (pa.int8(), np.int8),
-    "pose": (pa.float64(), np.float64),
-    "future": (pa.float32(), np.float32),
-    "future_valid": (pa.uint8(), np.uint8),
-    "visible": (pa.uint8(), np.uint8),
-    "to_predict": (pa.uint8(), np.uint8),
-    "is_sdc": (pa.uint8(), np.uint8),
-    "object_id": (pa.int64(), np.int64),
-    "track_index": (pa.int32(), np.int32),
-}
-_LANE_TYPES: dict[str, tuple[pa.DataType, type]] = {
-    "points": (pa.float32(), np.float32),
-    "pose": (pa.float64(), np.float64),
-    "lane_type": (pa.int8(), np.int8),
-    "speed_limit_mph": (pa.float32(), np.float32),
-    "interpolating": (pa.uint8(), np.uint8),
-    "signal_state": (pa.int8(), np.int8),
-    "stop_sign": (pa.uint8(), np.uint8),
-    "feature_id": (pa.int64(), np.int64),
-    "piece": (pa.int32(), np.int32),
-    "length": (pa.float32(), np.float32),
-}
-_REL_TYPES: dict[str, tuple[pa.DataType, type]] = {
-    "indptr": (pa.int32(), np.int32),
-    "indices": (pa.int32(), np.int32),
-    "kind": (pa.int8(), np.int8),
-    "attr": (pa.float32(), np.float32),
-}
-_BOOL_FIELDS = {
-    "agent": {"future_valid", "visible", "to_predict", "is_sdc"},
-    "lane": {"interpolating", "stop_sign"},
-}
+def cache_shapes(cfg: GraphConfig, schema: GraphSchema = SCHEMA) -> dict[str, tuple[int, ...]]:
+    """Trailing shape of every array column (the leading dimension is the node/edge count)."""
+    return {col: f.tail_shape(cfg) for col, _, f in schema.columns()}
 
 
-def _tails(cfg: GraphConfig) -> dict[str, tuple[int, ...]]:
-    """Trailing shape of every column (the leading dimension is the node/edge count)."""
-    t: dict[str, tuple[int, ...]] = {f"agent.{k}": () for k in _AGENT_TYPES}
-    t |= {f"lane.{k}": () for k in _LANE_TYPES}
-    t |= {
-        "agent.history": (cfg.history_steps, 7),
-        "agent.static": (3,),
-        "agent.pose": (3,),
-        "agent.future": (cfg.future_steps, 2),
-        "agent.future_valid": (cfg.future_steps,),
-        "lane.points": (cfg.lane_points, 2),
-        "lane.pose": (3,),
-    }
-    for rel in RELATIONS:
-        t |= {f"{rel}.{k}": () for k in _REL_TYPES} | {f"{rel}.attr": (4,)}
-    return t
+def _layout(schema: GraphSchema) -> dict[str, dict[str, Any]]:
+    return {
+        col: {"dtype": f.dtype.name, "stored": f.storage_dtype.name, "lead": f.lead.value,
+              "meaning": f.meaning, **({"channels": list(f.channels)} if f.channels else {})}
+        for col, _, f in schema.columns()
+    }  # fmt: skip
 
 
-def cache_schema(cfg: GraphConfig) -> pa.Schema:
-    """The fixed Arrow schema of a shard file for ``cfg`` (metadata: version, config, shapes)."""
+def cache_schema(cfg: GraphConfig, schema: GraphSchema = SCHEMA) -> pa.Schema:
+    """The fixed Arrow schema of a shard file for ``cfg`` (metadata: version, config, layout)."""
     cols: list[pa.Field] = [
         pa.field("scenario_id", pa.string(), nullable=False),
         pa.field("num_agents", pa.int32(), nullable=False),
         pa.field("num_lanes", pa.int32(), nullable=False),
     ]
-    for prefix, types in (("agent", _AGENT_TYPES), ("lane", _LANE_TYPES)):
-        cols += [
-            pa.field(f"{prefix}.{k}", pa.list_(t), nullable=False) for k, (t, _) in types.items()
-        ]
-    for rel in RELATIONS:
-        cols += [
-            pa.field(f"{rel}.{k}", pa.list_(t), nullable=False) for k, (t, _) in _REL_TYPES.items()
-        ]
+    cols += [
+        pa.field(col, pa.list_(pa.from_numpy_dtype(f.storage_dtype)), nullable=False)
+        for col, _, f in schema.columns()
+    ]
     meta = {
         "format": FORMAT_NAME,
         "schema_version": str(SCHEMA_VERSION),
         "config": cfg.canonical_json(),
         "config_hash": cfg.config_hash(),
-        "shapes": json.dumps({k: list(v) for k, v in _tails(cfg).items()}),
-        "relations": json.dumps({k: list(v) for k, v in RELATIONS.items()}),
+        "shapes": json.dumps({k: list(v) for k, v in cache_shapes(cfg, schema).items()}),
+        "relations": json.dumps({r.name: [r.src, r.dst] for r in schema.relations}),
+        "layout": json.dumps(_layout(schema), sort_keys=True),
     }
     return pa.schema(cols, metadata=meta)
 
@@ -114,68 +75,82 @@ def _list(values: np.ndarray, vtype: pa.DataType) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array([0, len(flat)], pa.int32()), flat)
 
 
-def graph_to_batch(g: SceneGraph, schema: pa.Schema) -> pa.RecordBatch:
-    """One scene graph as a single-row record batch of ``schema``."""
+def _owner_arrays(g: SceneGraph, owner: str, f: Field) -> np.ndarray:
+    if owner == g.agents.spec.name:
+        return np.asarray(g.agents.arrays[f.name])
+    if owner == g.lanes.spec.name:
+        return np.asarray(g.lanes.arrays[f.name])
+    r = g.relations[owner]
+    return np.asarray(getattr(r, f.name) if f.name in CSR_FIELDS else r.arrays[f.name])
+
+
+def graph_to_batch(
+    g: SceneGraph, schema: pa.Schema, layout: GraphSchema = SCHEMA
+) -> pa.RecordBatch:
+    """One scene graph as a single-row record batch of ``schema`` (built from ``layout``)."""
     if g.num_scenes != 1:
         raise ValueError("a cache row holds one scene; got a collated graph")
+    n_max = max(g.agents.num_nodes, g.lanes.num_nodes)
+    for rel in layout.relations:
+        r = g.relations[rel.name]
+        if r.indptr.size and max(int(r.indptr[-1]), n_max) >= 2**31:
+            raise ValueError(f"relation {rel.name} too large for the int32 cache layout")
     cols: list[pa.Array] = [
         pa.array([g.scenario_ids[0]], pa.string()),
         pa.array([g.agents.num_nodes], pa.int32()),
         pa.array([g.lanes.num_nodes], pa.int32()),
     ]
-    for nodes, types in ((g.agents, _AGENT_TYPES), (g.lanes, _LANE_TYPES)):
-        for k, (t, dt) in types.items():
-            cols.append(_list(np.asarray(getattr(nodes, k)).astype(dt, copy=False), t))
-    for rel in RELATIONS:
-        r = g.relations[rel]
-        if r.indptr.size and max(int(r.indptr[-1]), g.agents.num_nodes, g.lanes.num_nodes) >= 2**31:
-            raise ValueError(f"relation {rel} too large for the int32 cache layout")
-        for k, (t, dt) in _REL_TYPES.items():
-            cols.append(_list(np.asarray(getattr(r, k)).astype(dt, copy=False), t))
+    for _, owner, f in layout.columns():
+        values = _owner_arrays(g, owner, f).astype(f.storage_dtype, copy=False)
+        cols.append(_list(values, pa.from_numpy_dtype(f.storage_dtype)))
     return pa.RecordBatch.from_arrays(cols, schema=schema)
 
 
-def _np(col: pa.Array, dtype: type) -> np.ndarray:
+def _np(col: pa.Array, f: Field, shape: tuple[int, ...]) -> np.ndarray:
     # a single-row list column: its child array is exactly that row's values (offsets [0, n])
     flat = col.values if isinstance(col, pa.ListArray) else col
-    out: np.ndarray = flat.to_numpy(zero_copy_only=True)
-    return out.astype(dtype, copy=False) if out.dtype != dtype else out
+    out: np.ndarray = flat.to_numpy(zero_copy_only=True).reshape(shape)
+    if out.dtype == f.dtype:
+        return out
+    if f.dtype == np.bool_ and out.dtype.itemsize == 1:
+        return out.view(np.bool_)
+    return out.astype(f.dtype)
 
 
-def batch_to_graph(batch: pa.RecordBatch, shapes: dict[str, tuple[int, ...]]) -> SceneGraph:
+def batch_to_graph(
+    batch: pa.RecordBatch, shapes: dict[str, tuple[int, ...]], schema: GraphSchema = SCHEMA
+) -> SceneGraph:
     """Inverse of :func:`graph_to_batch` (arrays are views into ``batch``'s buffers)."""
     if batch.num_rows != 1:
         raise CacheError(f"a cache record batch holds one scene, got {batch.num_rows} rows")
     cols = dict(zip(batch.schema.names, batch.columns, strict=True))
     sid = str(cols["scenario_id"][0].as_py())
-    na = int(cols["num_agents"][0].as_py())
-    nl = int(cols["num_lanes"][0].as_py())
+    n = {
+        schema.agents.name: int(cols["num_agents"][0].as_py()),
+        schema.lanes.name: int(cols["num_lanes"][0].as_py()),
+    }
 
-    def node_arrays(prefix: str, types: dict[str, tuple[pa.DataType, type]], n: int) -> dict:
-        out = {}
-        for k, (_, dt) in types.items():
-            a = _np(cols[f"{prefix}.{k}"], dt).reshape((n, *shapes[f"{prefix}.{k}"]))
-            out[k] = a.view(np.bool_) if k in _BOOL_FIELDS[prefix] else a
-        return out
+    def arrays(owner: str, fields: tuple[Field, ...], lead: int | None) -> dict[str, np.ndarray]:
+        return {
+            f.name: _np(cols[f"{owner}.{f.name}"], f, (-1 if lead is None else lead, *shapes[f"{owner}.{f.name}"]))
+            for f in fields
+        }  # fmt: skip
 
-    agents = AgentNodes(**node_arrays("agent", _AGENT_TYPES, na))
-    lanes = LaneNodes(**node_arrays("lane", _LANE_TYPES, nl))
+    ag, ln = schema.agents, schema.lanes
+    agents = NodeSet(ag, arrays(ag.name, ag.fields, n[ag.name]))
+    lanes = NodeSet(ln, arrays(ln.name, ln.fields, n[ln.name]))
     relations = {}
-    for rel, (src, dst) in RELATIONS.items():
-        indices = _np(cols[f"{rel}.indices"], np.int32).astype(np.int64)
-        relations[rel] = Relation(
-            src=src,
-            dst=dst,
-            indptr=_np(cols[f"{rel}.indptr"], np.int32).astype(np.int64),
-            indices=indices,
-            kind=_np(cols[f"{rel}.kind"], np.int8),
-            attr=_np(cols[f"{rel}.attr"], np.float32).reshape(-1, 4),
+    for rel in schema.relations:
+        csr = arrays(rel.name, CSR_FIELDS.fields, None)
+        edge = arrays(rel.name, schema.edges.fields, None)
+        relations[rel.name] = Relation(
+            rel.src, rel.dst, csr["indptr"], csr["indices"], spec=schema.edges, **edge
         )
     return SceneGraph(
         scenario_ids=(sid,),
         agents=agents,
         lanes=lanes,
         relations=relations,
-        agent_scene=np.zeros(na, np.int32),
-        lane_scene=np.zeros(nl, np.int32),
+        agent_scene=np.zeros(n[ag.name], np.int32),
+        lane_scene=np.zeros(n[ln.name], np.int32),
     )

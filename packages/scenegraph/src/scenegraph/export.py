@@ -13,14 +13,13 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
 from typing import TYPE_CHECKING, Any, Literal
 
 import networkx as nx
 import numpy as np
 import scipy.sparse as sp
 
-from scenegraph.graph import AgentNodes, LaneNodes, SceneGraph
+from scenegraph.graph import SceneGraph
 
 if TYPE_CHECKING:  # pragma: no cover
     from torch_geometric.data import HeteroData
@@ -113,12 +112,12 @@ def to_pyg(g: SceneGraph) -> HeteroData:
         return torch.from_numpy(arr.copy())
 
     data = HeteroData()
-    for store, nodes, cls, scene in (
-        ("agent", g.agents, AgentNodes, g.agent_scene),
-        ("lane", g.lanes, LaneNodes, g.lane_scene),
+    for store, nodes, scene in (
+        ("agent", g.agents, g.agent_scene),
+        ("lane", g.lanes, g.lane_scene),
     ):
-        for f in fields(cls):
-            data[store][f.name] = tensor(f.name, getattr(nodes, f.name))
+        for name, arr in nodes.arrays.items():
+            data[store][name] = tensor(name, arr)
         data[store].num_nodes = int(nodes.num_nodes)
         if g.num_scenes > 1:
             data[store].batch = torch.from_numpy(scene.astype(np.int64))

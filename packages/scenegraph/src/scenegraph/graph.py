@@ -1,19 +1,13 @@
 """The heterogeneous scene graph: node sets ``agent`` and ``lane``, relations as target-grouped CSR.
 
+The containers hold arrays by the field names that :mod:`scenegraph.schema` declares (the one
+place that lists them): ``g.agents.history``, ``g.lanes.signal_state``, ``g.relations["A2L"].attr``.
+
 Shapes use ``Na`` agents, ``Nl`` lanes, ``E`` edges of a relation, ``H = 11`` history steps
 (T_h + 1), ``F = 80`` future steps. numpy only: no torch import here.
 
-Relations (``SceneGraph.relations[name]``), for an edge ``j -> i`` row ``i`` is the receiver:
-
-============ ====== ====== ===========================================================
-name         source target meaning
-============ ====== ====== ===========================================================
-``L2L_F``    lane   lane   row ``l`` receives from each exit lane of ``l`` (kind: successor)
-``L2L_O``    lane   lane   row ``l`` receives from its exit, entry, left and right lanes, by kind
-``A2L``      agent  lane   agent within ``radius`` of any original point of the lane
-``L2A``      lane   agent  lane in reach of one of the agent's aligned lanes (visible agents)
-``A2A``      agent  agent  j's aligned lane in reach of one of i's (visible, no self loops)
-============ ====== ====== ===========================================================
+Relations (``SceneGraph.relations[name]``; names, senders, receivers and meanings in
+:data:`scenegraph.schema.RELATION_SPECS`): for an edge ``j -> i``, row ``i`` is the receiver.
 
 The lane-lane rows are the lanes whose reach is being expanded, so that ``reach = I + A_1 +
 A_1 A_2 + ...`` (``A_k`` the relation of hop ``k``) can be read row by row: row ``l`` of ``L2L_F``
@@ -23,53 +17,155 @@ the lane it continues (the paper leaves the direction open; ``docs/design.md`` f
 
 from __future__ import annotations
 
-import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-HISTORY_STEPS = 11
-FUTURE_STEPS = 80
-#: per history step: dx, dy, vx, vy, cos(dtheta), sin(dtheta), valid
-AGENT_HISTORY_FEATURES = ("dx", "dy", "vx", "vy", "cos", "sin", "valid")
-#: edge geometry in the receiver's frame
-EDGE_FEATURES = ("dx", "dy", "cos", "sin")
+from scenegraph.schema import (
+    AGENT_HISTORY_FEATURES,
+    CSR_FIELDS,
+    EDGE_FEATURES,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    RELATIONS,
+    SCHEMA,
+    EdgeKind,
+    FieldSet,
+    GraphSchema,
+    HasDims,
+    Lead,
+    RelationSpec,
+)
 
-RELATIONS: dict[str, tuple[str, str]] = {
-    "L2L_F": ("lane", "lane"),
-    "L2L_O": ("lane", "lane"),
-    "A2L": ("agent", "lane"),
-    "L2A": ("lane", "agent"),
-    "A2A": ("agent", "agent"),
-}
-
-
-class EdgeKind(enum.IntEnum):
-    """Edge kinds. Lane-lane edges say how the sender relates to the receiver's lane."""
-
-    NONE = 0  # A2L, L2A, A2A: a single kind
-    SUCCESSOR = 1  # the sender is an exit lane of the receiver
-    PREDECESSOR = 2  # the sender is an entry lane of the receiver
-    LEFT = 3  # the sender is a left neighbour of the receiver
-    RIGHT = 4  # the sender is a right neighbour of the receiver
+Array = npt.NDArray[Any]
 
 
-@dataclass(frozen=True)
-class Relation:
-    """One relation as CSR grouped by target.
+class GraphInvariantError(ValueError):
+    """A scene graph breaks one of the invariants of :meth:`SceneGraph.validate`.
 
-    ``indptr`` ``[N_dst + 1]`` int64, ``indices`` ``[E]`` int64 source node indices (sorted
-    within each row, no duplicates), ``kind`` ``[E]`` int8 :class:`EdgeKind` codes,
-    ``attr`` ``[E, 4]`` float32 edge geometry ``[dx, dy, cos, sin]`` in the target's frame.
+    ``invariant``: its short name (``"CSR"``, ``"sorted rows"``, ...); ``detail``: what is wrong,
+    naming the field (``"A2L.indices outside [0, 12) (min -7, max 11)"``).
     """
 
+    def __init__(self, where: str, invariant: str, detail: str) -> None:
+        super().__init__(f"{where}: {invariant}: {detail}")
+        self.invariant = invariant
+        self.detail = detail
+
+
+class _Arrays:
+    """Arrays by the field names of a :class:`~scenegraph.schema.FieldSet` (``x.history``).
+
+    Immutable; the field names are checked against ``spec`` on construction (cheap), dtypes and
+    shapes by :meth:`SceneGraph.validate`.
+    """
+
+    __slots__ = ("_data", "spec")
+    spec: FieldSet
+    _data: Mapping[str, Array]
+
+    def __init__(self, spec: FieldSet, arrays: Mapping[str, Array]) -> None:
+        if tuple(arrays) != spec.names:
+            missing = [n for n in spec.names if n not in arrays]
+            extra = [n for n in arrays if n not in spec]
+            if missing or extra:
+                raise ValueError(
+                    f"{spec.name} fields: missing {missing}, not in the schema {extra}"
+                )
+            arrays = {n: arrays[n] for n in spec.names}
+        object.__setattr__(self, "spec", spec)
+        object.__setattr__(self, "_data", MappingProxyType(dict(arrays)))
+
+    def __getattr__(self, name: str) -> Array:
+        if name.startswith("_") or name == "spec":
+            raise AttributeError(name)
+        try:
+            return self._data[name]
+        except KeyError:
+            raise AttributeError(
+                f"{type(self).__name__} {self.spec.name!r} has no field {name!r} "
+                f"(fields: {', '.join(self.spec.names)})"
+            ) from None
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"{type(self).__name__} is immutable; use .replace({name}=...)")
+
+    @property
+    def arrays(self) -> Mapping[str, Array]:
+        """Read-only ``{field name: array}`` in schema order."""
+        return self._data
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"spec": self.spec, "data": dict(self._data)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        object.__setattr__(self, "spec", state["spec"])
+        object.__setattr__(self, "_data", MappingProxyType(state["data"]))
+
+
+class NodeSet(_Arrays):
+    """One node set (agents or lanes): ``[N, *tail]`` arrays by the schema's field names.
+
+    ``NodeSet(SCHEMA.agents, {"history": ..., ...})``; fields and their meaning:
+    :data:`scenegraph.schema.AGENT_FIELDS`, :data:`scenegraph.schema.LANE_FIELDS`.
+    """
+
+    __slots__ = ()
+
+    @classmethod
+    def of(cls, spec: FieldSet, **arrays: Array) -> NodeSet:
+        """``NodeSet(spec, arrays)`` with the arrays as keywords: ``NodeSet.of(SCHEMA.lanes, points=...)``."""
+        return cls(spec, arrays)
+
+    @property
+    def num_nodes(self) -> int:
+        return int(next(iter(self._data.values())).shape[0]) if self._data else 0
+
+    def replace(self, **changes: Array) -> NodeSet:
+        """A copy with some arrays replaced (names must be schema fields)."""
+        unknown = [n for n in changes if n not in self.spec]
+        if unknown:
+            raise ValueError(f"{self.spec.name} fields: not in the schema {unknown}")
+        return NodeSet(self.spec, {**self._data, **changes})
+
+    def __repr__(self) -> str:
+        return (
+            f"NodeSet({self.spec.name!r}, {self.num_nodes} nodes, fields={list(self.spec.names)})"
+        )
+
+
+class Relation(_Arrays):
+    """One relation as CSR grouped by receiver, plus the per-edge fields of ``spec``.
+
+    ``indptr`` ``[N_dst + 1]`` int64, ``indices`` ``[E]`` int64 senders (sorted within each row,
+    no duplicates); per edge (:data:`scenegraph.schema.EDGE_FIELDS`): ``kind`` ``[E]`` int8
+    :class:`EdgeKind` codes, ``attr`` ``[E, 4]`` float32 ``[dx, dy, cos, sin]`` in the
+    receiver's frame.
+    """
+
+    __slots__ = ("dst", "indices", "indptr", "src")
     src: str
     dst: str
     indptr: npt.NDArray[np.int64]
     indices: npt.NDArray[np.int64]
-    kind: npt.NDArray[np.int8]
-    attr: npt.NDArray[np.float32]
+
+    def __init__(
+        self,
+        src: str,
+        dst: str,
+        indptr: npt.NDArray[np.int64],
+        indices: npt.NDArray[np.int64],
+        *,
+        spec: FieldSet = SCHEMA.edges,
+        **edge_arrays: Array,
+    ) -> None:
+        super().__init__(spec, edge_arrays)
+        for k, v in (("src", src), ("dst", dst), ("indptr", indptr), ("indices", indices)):
+            object.__setattr__(self, k, v)
 
     @property
     def num_edges(self) -> int:
@@ -87,62 +183,28 @@ class Relation:
         """``[2, E]`` (source, target), PyG's convention."""
         return np.stack([self.indices, self.targets()])
 
+    def replace(self, **changes: Array) -> Relation:
+        """A copy with some arrays replaced: ``indptr``, ``indices`` or per-edge fields."""
+        indptr = changes.pop("indptr", self.indptr)
+        indices = changes.pop("indices", self.indices)
+        unknown = [n for n in changes if n not in self.spec]
+        if unknown:
+            raise ValueError(f"{self.spec.name} fields: not in the schema {unknown}")
+        return Relation(
+            self.src, self.dst, indptr, indices, spec=self.spec, **{**self._data, **changes}
+        )
 
-@dataclass(frozen=True)
-class AgentNodes:
-    """Agents: every track with at least one valid history step.
+    def __getstate__(self) -> dict[str, Any]:
+        return {**super().__getstate__(), "src": self.src, "dst": self.dst,
+                "indptr": self.indptr, "indices": self.indices}  # fmt: skip
 
-    ``history`` ``[Na, H, 7]`` float32 (see ``AGENT_HISTORY_FEATURES``) in the agent frame
-    (origin and heading at its last valid history state); ``static`` ``[Na, 3]`` float32
-    length, width, height; ``object_type`` ``[Na]`` int8 WOMD codes; ``pose`` ``[Na, 3]``
-    float64 global x, y, heading of the frame; ``future`` ``[Na, F, 2]`` float32 in the agent
-    frame and ``future_valid`` ``[Na, F]`` (all False on the test split); ``visible`` valid at
-    the current step; ``to_predict`` a WOMD ``tracks_to_predict`` entry; ``is_sdc``;
-    ``object_id`` and ``track_index`` tie each node back to the scenario.
-    """
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        for k in ("src", "dst", "indptr", "indices"):
+            object.__setattr__(self, k, state[k])
 
-    history: npt.NDArray[np.float32]
-    static: npt.NDArray[np.float32]
-    object_type: npt.NDArray[np.int8]
-    pose: npt.NDArray[np.float64]
-    future: npt.NDArray[np.float32]
-    future_valid: npt.NDArray[np.bool_]
-    visible: npt.NDArray[np.bool_]
-    to_predict: npt.NDArray[np.bool_]
-    is_sdc: npt.NDArray[np.bool_]
-    object_id: npt.NDArray[np.int64]
-    track_index: npt.NDArray[np.int32]
-
-    @property
-    def num_nodes(self) -> int:
-        return int(self.pose.shape[0])
-
-
-@dataclass(frozen=True)
-class LaneNodes:
-    """Lanes: one node per WOMD lane centre (or per piece when ``max_lane_length`` cuts).
-
-    ``points`` ``[Nl, H, 2]`` float32 resampled by arc length, in the lane frame;
-    ``pose`` ``[Nl, 3]`` float64 global x, y, heading of the lane frame; ``lane_type`` int8;
-    ``speed_limit_mph`` float32; ``interpolating`` bool; ``signal_state`` int8 WOMD code at the
-    current step (0 when none); ``stop_sign`` bool; ``feature_id`` int64 the WOMD lane id;
-    ``piece`` int32 index of the piece within its lane (0 when not cut); ``length`` float32 m.
-    """
-
-    points: npt.NDArray[np.float32]
-    pose: npt.NDArray[np.float64]
-    lane_type: npt.NDArray[np.int8]
-    speed_limit_mph: npt.NDArray[np.float32]
-    interpolating: npt.NDArray[np.bool_]
-    signal_state: npt.NDArray[np.int8]
-    stop_sign: npt.NDArray[np.bool_]
-    feature_id: npt.NDArray[np.int64]
-    piece: npt.NDArray[np.int32]
-    length: npt.NDArray[np.float32]
-
-    @property
-    def num_nodes(self) -> int:
-        return int(self.pose.shape[0])
+    def __repr__(self) -> str:
+        return f"Relation({self.src!r} -> {self.dst!r}, {self.num_edges} edges)"
 
 
 @dataclass(frozen=True)
@@ -154,8 +216,8 @@ class SceneGraph:
     """
 
     scenario_ids: tuple[str, ...]
-    agents: AgentNodes
-    lanes: LaneNodes
+    agents: NodeSet
+    lanes: NodeSet
     relations: dict[str, Relation]
     agent_scene: npt.NDArray[np.int32]
     lane_scene: npt.NDArray[np.int32]
@@ -163,3 +225,177 @@ class SceneGraph:
     @property
     def num_scenes(self) -> int:
         return len(self.scenario_ids)
+
+    @property
+    def schema(self) -> GraphSchema:
+        """The layout of this graph: its node sets' and edges' fields, the schema's relations."""
+        edges = next(iter(self.relations.values())).spec if self.relations else SCHEMA.edges
+        return GraphSchema(agents=self.agents.spec, lanes=self.lanes.spec, edges=edges,
+                           relations=SCHEMA.relations)  # fmt: skip
+
+    def validate(
+        self,
+        dims: HasDims | None = None,
+        schema: GraphSchema | None = None,
+        *,
+        structure_only: bool = False,
+    ) -> None:
+        """Raise :class:`GraphInvariantError` naming the broken invariant, else return.
+
+        Checks every field's dtype and shape against ``schema`` (default: :attr:`schema`;
+        trailing :class:`~scenegraph.schema.Dim` sizes only when ``dims``, a ``GraphConfig``,
+        is given), finite floats, and per relation: sender/receiver sets, a CSR row pointer over
+        the receivers, senders in range, sorted and unique within each row, no self loops,
+        ``L2A``/``A2A`` received and ``A2A`` sent by visible agents only. Cost: O(nodes + edges),
+        vectorised. ``structure_only``: only the fields, dtypes, shapes, CSR pointers and sender
+        ranges (what indexing needs), as the cache's read check uses it.
+        """
+        sch = schema if schema is not None else self.schema
+        n = {sch.agents.name: self.agents.num_nodes, sch.lanes.name: self.lanes.num_nodes}
+        where = f"scene graph {list(self.scenario_ids[:3])}"
+        _check_nodes(self, sch, n, dims, where, structure_only)
+        if set(self.relations) != {r.name for r in sch.relations}:
+            have, want = sorted(self.relations), [r.name for r in sch.relations]
+            raise _fail(where, "relations", f"{have}, the schema has {want}")
+        for spec in sch.relations:
+            _check_relation(self.relations[spec.name], spec, sch, n, dims, where, structure_only)
+        if not structure_only:
+            _check_visibility(self, where)
+
+
+def _fail(where: str, invariant: str, detail: str) -> GraphInvariantError:
+    return GraphInvariantError(where, invariant, detail)
+
+
+def _check_fields(
+    arrays: _Arrays,
+    label: str,
+    lead: dict[Lead, int],
+    dims: HasDims | None,
+    where: str,
+    finite: bool,
+) -> None:
+    """dtype, leading size and trailing shape of every field, and (``finite``) finite floats."""
+    if arrays.spec.names != tuple(arrays.arrays):
+        raise _fail(where, "fields", f"{list(arrays.arrays)}, schema {list(arrays.spec.names)}")
+    for f in arrays.spec.fields:
+        a = arrays.arrays[f.name]
+        name = f"{label}.{f.name}"
+        if a.dtype != f.dtype:
+            raise _fail(where, "dtype", f"{name} is {a.dtype}, the schema says {f.dtype}")
+        want = [lead[f.lead], *(d if isinstance(d, int) else None for d in f.tail)]
+        if dims is not None:
+            want = [lead[f.lead], *f.tail_shape(dims)]
+        if a.ndim != len(want) or any(
+            w is not None and w != s for w, s in zip(want, a.shape, strict=True)
+        ):
+            shown = tuple("*" if w is None else w for w in want)
+            raise _fail(where, "shape", f"{name} has shape {a.shape}, expected {shown}")
+        if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise _fail(where, "finite", f"{name} holds non-finite values")
+
+
+def _check_nodes(
+    g: SceneGraph,
+    sch: GraphSchema,
+    n: dict[str, int],
+    dims: HasDims | None,
+    where: str,
+    structure_only: bool,
+) -> None:
+    for nodes, spec, scene in (
+        (g.agents, sch.agents, g.agent_scene),
+        (g.lanes, sch.lanes, g.lane_scene),
+    ):
+        if nodes.spec is not spec and nodes.spec != spec:
+            raise _fail(
+                where,
+                "schema",
+                f"node set {nodes.spec.name!r} differs from the schema's {spec.name!r}",
+            )
+        _check_fields(nodes, spec.name, {Lead.NODES: n[spec.name]}, dims, where, not structure_only)
+        if scene.shape != (n[spec.name],):
+            raise _fail(
+                where,
+                "scene index",
+                f"{spec.name}_scene has shape {scene.shape}, expected ({n[spec.name]},)",
+            )
+        if (
+            not structure_only
+            and scene.size
+            and not (0 <= scene.min() and scene.max() < g.num_scenes)
+        ):
+            raise _fail(where, "scene index", f"{spec.name}_scene outside [0, {g.num_scenes})")
+
+
+def _check_relation(
+    r: Relation,
+    spec: RelationSpec,
+    sch: GraphSchema,
+    n: dict[str, int],
+    dims: HasDims | None,
+    where: str,
+    structure_only: bool,
+) -> None:
+    name = spec.name
+    if (r.src, r.dst) != (spec.src, spec.dst):
+        raise _fail(
+            where,
+            "endpoints",
+            f"{name} is {r.src} -> {r.dst}, the schema says {spec.src} -> {spec.dst}",
+        )
+    if r.spec is not sch.edges and r.spec != sch.edges:
+        raise _fail(where, "schema", f"{name}: its edge fields differ from the schema's")
+    for f, a in ((CSR_FIELDS["indptr"], r.indptr), (CSR_FIELDS["indices"], r.indices)):
+        if a.dtype != f.dtype or a.ndim != 1:
+            raise _fail(
+                where, "dtype", f"{name}.{f.name} is {a.dtype} {a.shape}, expected 1-d {f.dtype}"
+            )
+    indptr, indices, e = r.indptr, r.indices, r.num_edges
+    if (
+        indptr.shape != (n[r.dst] + 1,)
+        or indptr[0] != 0
+        or indptr[-1] != e
+        or np.any(np.diff(indptr) < 0)
+    ):
+        raise _fail(
+            where,
+            "CSR",
+            f"{name}.indptr is not a row pointer over {n[r.dst]} receivers and {e} edges",
+        )
+    if e and (int(indices.min()) < 0 or int(indices.max()) >= n[r.src]):
+        raise _fail(where, "sender range", f"{name}.indices outside [0, {n[r.src]}) "
+                    f"(min {int(indices.min())}, max {int(indices.max())})")  # fmt: skip
+    lead = {Lead.EDGES: e, Lead.ROW_POINTERS: n[r.dst] + 1}
+    _check_fields(r, name, lead, dims, where, not structure_only)
+    if structure_only or not e:
+        return
+    rows = r.targets()
+    if not np.all(np.diff(rows * max(n[r.src], 1) + indices) > 0):
+        raise _fail(where, "sorted rows", f"{name}: senders not sorted within a row, or duplicated")
+    if r.src == r.dst and np.any(rows == indices):
+        raise _fail(where, "no self loops", f"{name}: a node sends to itself")
+
+
+def _check_visibility(g: SceneGraph, where: str) -> None:
+    vis = g.agents.visible
+    for name in ("L2A", "A2A"):
+        if not vis[g.relations[name].targets()].all():
+            raise _fail(where, "visible receivers", f"{name}: an invisible agent receives")
+    if not vis[g.relations["A2A"].indices].all():
+        raise _fail(where, "visible senders", "A2A: an invisible agent sends")
+
+
+__all__ = [
+    "AGENT_HISTORY_FEATURES",
+    "CSR_FIELDS",
+    "EDGE_FEATURES",
+    "FUTURE_STEPS",
+    "HISTORY_STEPS",
+    "RELATIONS",
+    "EdgeKind",
+    "GraphInvariantError",
+    "NodeSet",
+    "Relation",
+    "SceneGraph",
+]

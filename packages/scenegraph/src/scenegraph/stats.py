@@ -621,8 +621,7 @@ def _slim(g: SceneGraph) -> SceneGraph:
     from dataclasses import replace
 
     a = g.agents
-    agents = replace(
-        a,
+    agents = a.replace(
         history=np.zeros((a.num_nodes, 0, a.history.shape[-1]), np.float32),  # no view: frees
         future=np.zeros((a.num_nodes, 0, 2), np.float32),
         future_valid=np.zeros((a.num_nodes, 0), np.bool_),

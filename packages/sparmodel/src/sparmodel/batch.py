@@ -1,22 +1,54 @@
 """A :class:`scenegraph.graph.SceneGraph` (one scene or several collated) as torch tensors.
 
-Edges keep the graph's CSR order (grouped by target, sources sorted within a target), so the
-segment softmax of :mod:`sparmodel.attention` can use the ``ptr`` of every relation directly.
+The layout is the graph's (:mod:`scenegraph.schema`), with the same names: ``batch.agents.history``,
+``batch.lanes.signal_state``, ``batch.edges["A2L"].attr``; every schema field is carried, so a
+new field reaches the model without an edit here. Integer fields become int64 (embedding and
+index inputs), floats and bools keep their dtype. Edges keep the graph's CSR order (grouped by
+target, sources sorted within a target), so the segment softmax of :mod:`sparmodel.attention`
+can use the ``ptr`` of every relation directly; ``edge_index`` ``[2, E]`` is (source, target),
+PyG's convention. :meth:`GraphBatch.to` and :meth:`GraphBatch.pin_memory` are one tree map
+(:func:`map_tensors`) over the whole batch.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, fields, is_dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 from scenegraph.graph import RELATIONS, SceneGraph
+from scenegraph.schema import FieldSet
 
 #: relation -> integer id used by the edge-type embedding
 RELATION_IDS: dict[str, int] = {name: i for i, name in enumerate(RELATIONS)}
 DECODER_NAMES = ("vehicle", "pedestrian", "cyclist")
 #: WOMD ObjectType code (0..4) -> index into DECODER_NAMES (unset and other: vehicle)
 DECODER_OF_TYPE = (0, 0, 1, 2, 0)
+
+T = TypeVar("T")
+
+
+def map_tensors(fn: Callable[[torch.Tensor], torch.Tensor], tree: T) -> T:
+    """``tree`` with ``fn`` applied to every tensor in it: through dicts, lists, tuples and
+    (non-frozen) dataclasses, rebuilt with the same fields; anything else is kept as it is,
+    frozen dataclasses included (schema specs and configs, which hold no tensors)."""
+    if isinstance(tree, torch.Tensor):
+        return fn(tree)  # type: ignore[return-value]
+    if isinstance(tree, dict):
+        return {k: map_tensors(fn, v) for k, v in tree.items()}  # type: ignore[return-value]
+    if isinstance(tree, list | tuple):
+        return type(tree)(map_tensors(fn, v) for v in tree)  # type: ignore[return-value]
+    if is_dataclass(tree) and not isinstance(tree, type) and not _frozen(tree):
+        values = {f.name: map_tensors(fn, getattr(tree, f.name)) for f in fields(tree) if f.init}
+        return type(tree)(**values)
+    return tree
+
+
+def _frozen(obj: object) -> bool:
+    params = getattr(type(obj), "__dataclass_params__", None)
+    return bool(getattr(params, "frozen", False))
 
 
 def decoder_plan(object_type: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -32,74 +64,84 @@ def decoder_plan(object_type: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
 
 
 @dataclass
-class EdgeSet:
-    """One relation: ``edge_index`` ``[2, E]`` int64 (source, target) in CSR order,
-    ``ptr`` ``[N_dst + 1]`` int64, ``kind`` ``[E]`` int64 :class:`scenegraph.graph.EdgeKind`,
-    ``attr`` ``[E, 4]`` float32 ``[dx, dy, cos, sin]`` in the target's frame."""
+class TensorSet:
+    """The tensors of one node set (or of a relation's edges) by the schema's field names:
+    ``nodes.history``, ``nodes["history"]``; ``spec`` is the :class:`FieldSet` they follow."""
+
+    spec: FieldSet
+    tensors: dict[str, torch.Tensor]
+
+    def __getattr__(self, name: str) -> torch.Tensor:
+        if name.startswith("_") or name in ("spec", "tensors"):
+            raise AttributeError(name)
+        try:
+            return self.tensors[name]
+        except KeyError:
+            raise AttributeError(
+                f"{type(self).__name__} {self.spec.name!r} has no field {name!r} "
+                f"(fields: {', '.join(self.tensors)})"
+            ) from None
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        return self.tensors[name]
+
+    def replace(self, **changes: torch.Tensor) -> TensorSet:
+        """A copy with some tensors replaced (names must be fields of ``spec``)."""
+        unknown = [n for n in changes if n not in self.tensors]
+        if unknown:
+            raise ValueError(f"{self.spec.name} fields: not in the batch {unknown}")
+        return TensorSet(self.spec, {**self.tensors, **changes})
+
+    @property
+    def num_rows(self) -> int:
+        return int(next(iter(self.tensors.values())).shape[0]) if self.tensors else 0
+
+
+@dataclass
+class EdgeSet(TensorSet):
+    """One relation: ``edge_index`` ``[2, E]`` int64 (source, target) in CSR order, ``ptr``
+    ``[N_dst + 1]`` int64 (the CSR ``indptr``), and the per-edge fields of ``spec``
+    (:data:`scenegraph.schema.EDGE_FIELDS`: ``kind`` ``[E]`` int64 :class:`EdgeKind`,
+    ``attr`` ``[E, 4]`` float32 ``[dx, dy, cos, sin]`` in the target's frame)."""
 
     edge_index: torch.Tensor
     ptr: torch.Tensor
-    kind: torch.Tensor
-    attr: torch.Tensor
 
     @property
     def num_edges(self) -> int:
         return int(self.edge_index.shape[1])
 
-    def to(self, device: torch.device | str | None, non_blocking: bool = False) -> EdgeSet:
-        return EdgeSet(
-            *(getattr(self, f.name).to(device, non_blocking=non_blocking) for f in fields(self))
-        )
-
 
 @dataclass
 class GraphBatch:
-    """Tensors of a (collated) scene graph.
+    """Tensors of a (collated) scene graph, laid out as :class:`SceneGraph`.
 
-    Agents (``Na``): ``agent_history`` ``[Na, 11, 7]`` float32, ``agent_static`` ``[Na, 3]``
-    float32 (length, width, height), ``agent_type`` ``[Na]`` int64 WOMD object type,
-    ``agent_pose`` ``[Na, 3]`` float64 global frame, ``future`` ``[Na, 80, 2]`` float32 agent
-    frame, ``future_valid`` ``[Na, 80]`` bool, ``visible``/``to_predict``/``is_sdc`` ``[Na]``
-    bool, ``object_id`` ``[Na]`` int64, ``agent_scene`` ``[Na]`` int64.
-    Lanes (``Nl``): ``lane_points`` ``[Nl, 11, 2]`` float32 lane frame, ``lane_type``,
-    ``lane_signal`` ``[Nl]`` int64, ``lane_speed_limit`` ``[Nl]`` float32 mph,
-    ``lane_interpolating``/``lane_stop_sign`` ``[Nl]`` bool, ``lane_pose`` ``[Nl, 3]`` float64,
-    ``lane_scene`` ``[Nl]`` int64. ``edges`` maps relation name to :class:`EdgeSet`.
+    ``agents`` (``Na`` rows) and ``lanes`` (``Nl``): every field of the graph's schema
+    (``agents.history`` ``[Na, 11, 7]`` float32, ``agents.object_type`` ``[Na]`` int64,
+    ``agents.pose`` ``[Na, 3]`` float64, ``agents.future_valid`` ``[Na, 80]`` bool,
+    ``lanes.points`` ``[Nl, 11, 2]``, ``lanes.signal_state`` ``[Nl]`` int64, ...; the list is
+    :data:`scenegraph.schema.AGENT_FIELDS` / ``LANE_FIELDS``). ``agent_scene`` ``[Na]`` /
+    ``lane_scene`` ``[Nl]`` int64; ``edges`` maps relation name to :class:`EdgeSet`.
     ``decoder_order`` ``[Na]`` int64 and ``decoder_counts`` (host ints): the agents grouped by
     type decoder (:func:`decoder_plan`; ``None`` when the batch was assembled by hand).
     """
 
-    agent_history: torch.Tensor
-    agent_static: torch.Tensor
-    agent_type: torch.Tensor
-    agent_pose: torch.Tensor
-    future: torch.Tensor
-    future_valid: torch.Tensor
-    visible: torch.Tensor
-    to_predict: torch.Tensor
-    is_sdc: torch.Tensor
-    object_id: torch.Tensor
-    agent_scene: torch.Tensor
-    lane_points: torch.Tensor
-    lane_type: torch.Tensor
-    lane_signal: torch.Tensor
-    lane_speed_limit: torch.Tensor
-    lane_interpolating: torch.Tensor
-    lane_stop_sign: torch.Tensor
-    lane_pose: torch.Tensor
-    lane_scene: torch.Tensor
+    agents: TensorSet
+    lanes: TensorSet
     edges: dict[str, EdgeSet]
+    agent_scene: torch.Tensor
+    lane_scene: torch.Tensor
     scenario_ids: tuple[str, ...]
     decoder_order: torch.Tensor | None = None
     decoder_counts: tuple[int, ...] | None = None
 
     @property
     def num_agents(self) -> int:
-        return int(self.agent_history.shape[0])
+        return int(self.agent_scene.shape[0])
 
     @property
     def num_lanes(self) -> int:
-        return int(self.lane_points.shape[0])
+        return int(self.lane_scene.shape[0])
 
     @property
     def num_scenes(self) -> int:
@@ -107,38 +149,17 @@ class GraphBatch:
 
     @property
     def device(self) -> torch.device:
-        return self.agent_history.device
+        return self.agent_scene.device
 
     def to(self, device: torch.device | str | None, non_blocking: bool = False) -> GraphBatch:
         """A copy on ``device`` (``None`` keeps the current one)."""
         if device is None:
             return self
-        kwargs: dict[str, object] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, torch.Tensor):
-                kwargs[f.name] = value.to(device, non_blocking=non_blocking)
-            elif f.name == "edges":
-                kwargs[f.name] = {k: e.to(device, non_blocking) for k, e in value.items()}
-            else:
-                kwargs[f.name] = value
-        return GraphBatch(**kwargs)  # type: ignore[arg-type]
+        return map_tensors(lambda t: t.to(device, non_blocking=non_blocking), self)
 
     def pin_memory(self) -> GraphBatch:
         """Pinned copy (DataLoader ``pin_memory=True`` calls this)."""
-        kwargs: dict[str, object] = {}
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, torch.Tensor):
-                kwargs[f.name] = value.pin_memory()
-            elif f.name == "edges":
-                kwargs[f.name] = {
-                    k: EdgeSet(*(getattr(e, g.name).pin_memory() for g in fields(e)))
-                    for k, e in value.items()
-                }
-            else:
-                kwargs[f.name] = value
-        return GraphBatch(**kwargs)  # type: ignore[arg-type]
+        return map_tensors(torch.Tensor.pin_memory, self)
 
     @classmethod
     def from_graph(cls, g: SceneGraph, device: torch.device | str | None = None) -> GraphBatch:
@@ -146,64 +167,41 @@ class GraphBatch:
 
         Raises ``ValueError`` naming the field when shapes disagree or a relation is missing.
         """
-        a, ln = g.agents, g.lanes
-        na, nl = a.num_nodes, ln.num_nodes
-        _check(a.history.shape[:1] == (na,) and a.history.ndim == 3, "agents.history", g)
-        _check(a.future.shape[:2] == (na, a.future.shape[1]), "agents.future", g)
-        _check(ln.points.ndim == 3 and ln.points.shape[0] == nl, "lanes.points", g)
-
-        def t(x: np.ndarray, dtype: torch.dtype) -> torch.Tensor:
-            x = np.ascontiguousarray(x)
-            if not x.flags.writeable:
-                # Cache arrays are read-only memory maps: a tensor must not alias them, since an
-                # in-place op on it would write to (or fault on) the mapped file.
-                x = x.copy()
-            return torch.from_numpy(x).to(dtype)
-
-        order, counts = decoder_plan(np.asarray(a.object_type))
+        na, nl = g.agents.num_nodes, g.lanes.num_nodes
+        where = f"SceneGraph {g.scenario_ids[:3]}"
+        for nodes, n in ((g.agents, na), (g.lanes, nl)):
+            for name, a in nodes.arrays.items():
+                if a.shape[:1] != (n,):
+                    raise ValueError(f"{where}: field {nodes.spec.name}s.{name} has a bad shape")
         edges: dict[str, EdgeSet] = {}
         sizes = {"agent": na, "lane": nl}
         for name, (src, dst) in RELATIONS.items():
             if name not in g.relations:
-                raise ValueError(f"SceneGraph {g.scenario_ids[:3]}: relation {name!r} missing")
+                raise ValueError(f"{where}: relation {name!r} missing")
             rel = g.relations[name]
             if rel.num_dst != sizes[dst]:
                 raise ValueError(
-                    f"SceneGraph {g.scenario_ids[:3]}: relation {name} has {rel.num_dst} "
+                    f"{where}: relation {name} has {rel.num_dst} "
                     f"targets, expected {sizes[dst]} {dst} nodes"
                 )
             if rel.num_edges and int(rel.indices.max()) >= sizes[src]:
                 raise ValueError(
-                    f"SceneGraph {g.scenario_ids[:3]}: relation {name} source index "
+                    f"{where}: relation {name} source index "
                     f"{int(rel.indices.max())} out of range for {sizes[src]} {src} nodes"
                 )
             edges[name] = EdgeSet(
-                edge_index=t(rel.edge_index(), torch.int64),
-                ptr=t(rel.indptr, torch.int64),
-                kind=t(rel.kind, torch.int64),
-                attr=t(rel.attr, torch.float32).reshape(-1, 4),
+                spec=rel.spec,
+                tensors=_tensors(rel.arrays),
+                edge_index=_tensor(rel.edge_index()),
+                ptr=_tensor(rel.indptr),
             )
+        order, counts = decoder_plan(np.asarray(g.agents.object_type))
         batch = cls(
-            agent_history=t(a.history, torch.float32),
-            agent_static=t(a.static, torch.float32),
-            agent_type=t(a.object_type, torch.int64),
-            agent_pose=t(a.pose, torch.float64),
-            future=t(a.future, torch.float32),
-            future_valid=t(a.future_valid, torch.bool),
-            visible=t(a.visible, torch.bool),
-            to_predict=t(a.to_predict, torch.bool),
-            is_sdc=t(a.is_sdc, torch.bool),
-            object_id=t(a.object_id, torch.int64),
-            agent_scene=t(g.agent_scene, torch.int64),
-            lane_points=t(ln.points, torch.float32),
-            lane_type=t(ln.lane_type, torch.int64),
-            lane_signal=t(ln.signal_state, torch.int64),
-            lane_speed_limit=t(ln.speed_limit_mph, torch.float32),
-            lane_interpolating=t(ln.interpolating, torch.bool),
-            lane_stop_sign=t(ln.stop_sign, torch.bool),
-            lane_pose=t(ln.pose, torch.float64),
-            lane_scene=t(g.lane_scene, torch.int64),
+            agents=TensorSet(g.agents.spec, _tensors(g.agents.arrays)),
+            lanes=TensorSet(g.lanes.spec, _tensors(g.lanes.arrays)),
             edges=edges,
+            agent_scene=_tensor(g.agent_scene),
+            lane_scene=_tensor(g.lane_scene),
             scenario_ids=tuple(g.scenario_ids),
             decoder_order=torch.from_numpy(order),
             decoder_counts=counts,
@@ -211,6 +209,16 @@ class GraphBatch:
         return batch.to(device)
 
 
-def _check(ok: bool, field: str, g: SceneGraph) -> None:
-    if not ok:
-        raise ValueError(f"SceneGraph {g.scenario_ids[:3]}: field {field} has a bad shape")
+def _tensor(x: np.ndarray) -> torch.Tensor:
+    """``x`` as a tensor: integers as int64, floats and bools as they are."""
+    x = np.ascontiguousarray(x)
+    if not x.flags.writeable:
+        # Cache arrays are read-only memory maps: a tensor must not alias them, since an
+        # in-place op on it would write to (or fault on) the mapped file.
+        x = x.copy()
+    t = torch.from_numpy(x)
+    return t.to(torch.int64) if x.dtype.kind in "iu" else t
+
+
+def _tensors(arrays: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+    return {name: _tensor(a) for name, a in arrays.items()}

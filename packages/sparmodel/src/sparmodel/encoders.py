@@ -3,7 +3,9 @@
 Every input is already in the node's own frame (agents: origin and heading at the last valid
 history state; lanes: first point and first-segment heading; edges: the receiver's frame), so
 the encoders see no global coordinates and the model is invariant to rotating and translating the
-scene.
+scene. The node encoders take their inputs by the schema's field names (:mod:`scenegraph.schema`)
+as keyword arguments; ``inputs`` lists them, and the model passes exactly those fields of
+``batch.agents`` / ``batch.lanes``.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ class AgentEncoder(nn.Module):
     (length, width, height in m), ``object_type`` ``[Na]`` int64 -> ``[Na, hidden]``.
     """
 
+    #: the agent fields read (keyword arguments of :meth:`forward`)
+    inputs = ("history", "static", "object_type")
     inv_scale: torch.Tensor
 
     def __init__(self, config: ModelConfig) -> None:
@@ -54,7 +58,7 @@ class AgentEncoder(nn.Module):
         self.norm = nn.LayerNorm(h)
 
     def forward(
-        self, history: torch.Tensor, static: torch.Tensor, object_type: torch.Tensor
+        self, *, history: torch.Tensor, static: torch.Tensor, object_type: torch.Tensor
     ) -> torch.Tensor:
         x = torch.relu(self.input(history * self.inv_scale))
         _, last = self.gru(x)  # [1, Na, h]
@@ -69,6 +73,16 @@ class LaneEncoder(nn.Module):
     the lane frame divided by ``lane_scale``. Attributes: lane type, traffic-signal state at the
     current step, speed limit (mph / ``speed_limit_scale``), stop sign, interpolating.
     """
+
+    #: the lane fields read (keyword arguments of :meth:`forward`)
+    inputs = (
+        "points",
+        "lane_type",
+        "signal_state",
+        "speed_limit_mph",
+        "stop_sign",
+        "interpolating",
+    )
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -85,10 +99,11 @@ class LaneEncoder(nn.Module):
 
     def forward(
         self,
+        *,
         points: torch.Tensor,
         lane_type: torch.Tensor,
-        signal: torch.Tensor,
-        speed_limit: torch.Tensor,
+        signal_state: torch.Tensor,
+        speed_limit_mph: torch.Tensor,
         stop_sign: torch.Tensor,
         interpolating: torch.Tensor,
     ) -> torch.Tensor:
@@ -97,11 +112,12 @@ class LaneEncoder(nn.Module):
         x = torch.relu(self.input(torch.cat([p, step], dim=-1)))
         _, last = self.gru(x)
         scalars = torch.stack(
-            [speed_limit * self.inv_speed, stop_sign.to(p.dtype), interpolating.to(p.dtype)], -1
+            [speed_limit_mph * self.inv_speed, stop_sign.to(p.dtype), interpolating.to(p.dtype)],
+            -1,
         )
         attr = (
             self.type_embedding(lane_type.clamp(0, NUM_LANE_TYPES - 1))
-            + self.signal_embedding(signal.clamp(0, NUM_SIGNAL_STATES - 1))
+            + self.signal_embedding(signal_state.clamp(0, NUM_SIGNAL_STATES - 1))
             + self.scalars(scalars)
         )
         return self.norm(self.fuse(torch.cat([last[0], torch.relu(attr)], dim=-1)))

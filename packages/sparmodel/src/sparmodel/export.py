@@ -34,12 +34,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from scenegraph.schema import SCHEMA
 from torch import nn
 
 from sparmodel.attention import GatedGraphAttention
-from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, EdgeSet, GraphBatch
+from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, EdgeSet, GraphBatch, TensorSet
 from sparmodel.blocking import Blocking
 from sparmodel.config import ModelConfig
+from sparmodel.encoders import AgentEncoder, LaneEncoder
 from sparmodel.model import SparSceneModel
 
 PRETRAINED_FORMAT = "sparscene-pretrained"
@@ -47,14 +49,14 @@ PRETRAINED_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 ONNX_OPSET = 18
-NODE_INPUTS = (
-    "agent_history", "agent_static", "agent_type", "lane_points", "lane_type", "lane_signal",
-    "lane_speed_limit", "lane_stop_sign", "lane_interpolating",
-)  # fmt: skip
+#: the node fields the encoders read, as ``<node set>.<field>`` (``agent.history``, ...)
+NODE_INPUTS = tuple(f"agent.{n}" for n in AgentEncoder.inputs) + tuple(
+    f"lane.{n}" for n in LaneEncoder.inputs
+)
 EDGE_FIELDS = ("edge_index", "ptr", "kind", "attr")
 RELATIONS = ("A2L", "L2A", "A2A")
-#: the ONNX model's inputs, in order (GraphBatch fields; edges as ``<relation>_<field>``)
-ONNX_INPUTS = NODE_INPUTS + tuple(f"{r.lower()}_{f}" for r in RELATIONS for f in EDGE_FIELDS)
+#: the ONNX model's inputs, in order (GraphBatch fields; edges as ``<relation>.<field>``)
+ONNX_INPUTS = NODE_INPUTS + tuple(f"{r}.{f}" for r in RELATIONS for f in EDGE_FIELDS)
 
 
 class ExportError(ValueError):
@@ -98,18 +100,25 @@ class OnnxSparScene(nn.Module):
         self.model = inner
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        nodes = dict(zip(NODE_INPUTS, inputs[: len(NODE_INPUTS)], strict=True))
+        named = dict(zip(NODE_INPUTS, inputs[: len(NODE_INPUTS)], strict=True))
+        by_set: dict[str, dict[str, torch.Tensor]] = {"agent": {}, "lane": {}}
+        for key, t in named.items():
+            node_set, field = key.split(".")
+            by_set[node_set][field] = t
         rest = inputs[len(NODE_INPUTS) :]
-        edges = {r: EdgeSet(*rest[4 * i : 4 * i + 4]) for i, r in enumerate(RELATIONS)}
-        empty = nodes["agent_history"].new_zeros(0)
+        edges = {
+            r: EdgeSet(spec=SCHEMA.edges, tensors={"kind": rest[4 * i + 2], "attr": rest[4 * i + 3]},
+                       edge_index=rest[4 * i], ptr=rest[4 * i + 1])
+            for i, r in enumerate(RELATIONS)
+        }  # fmt: skip
+        agents = by_set["agent"]
         batch = GraphBatch(
-            **nodes,  # type: ignore[arg-type]
-            agent_pose=empty, future=empty, future_valid=empty, visible=empty, to_predict=empty,
-            is_sdc=empty, object_id=empty, agent_scene=empty, lane_pose=empty, lane_scene=empty,
-            edges=edges, scenario_ids=(),
+            agents=TensorSet(SCHEMA.agents, agents), lanes=TensorSet(SCHEMA.lanes, by_set["lane"]),
+            edges=edges, agent_scene=torch.zeros_like(agents["object_type"]),
+            lane_scene=torch.zeros_like(by_set["lane"]["lane_type"]), scenario_ids=(),
         )  # fmt: skip
         features = self.model.encode(batch)
-        route = self.model.decoder_of_type[nodes["agent_type"].clamp(0, len(DECODER_OF_TYPE) - 1)]
+        route = self.model.decoder_of_type[agents["object_type"].clamp(0, len(DECODER_OF_TYPE) - 1)]
         traj: torch.Tensor | None = None
         scores: torch.Tensor | None = None
         for d, name in enumerate(DECODER_NAMES):
@@ -124,7 +133,8 @@ class OnnxSparScene(nn.Module):
 
 def onnx_inputs(batch: GraphBatch) -> dict[str, np.ndarray]:
     """The ONNX model's inputs of a batch (CPU numpy arrays, by :data:`ONNX_INPUTS` name)."""
-    tensors = [getattr(batch, n) for n in NODE_INPUTS]
+    sets = {"agent": batch.agents, "lane": batch.lanes}
+    tensors = [sets[key.split(".")[0]][key.split(".")[1]] for key in NODE_INPUTS]
     for r in RELATIONS:
         tensors += [getattr(batch.edges[r], f) for f in EDGE_FIELDS]
     return {n: t.detach().cpu().numpy() for n, t in zip(ONNX_INPUTS, tensors, strict=True)}
@@ -132,14 +142,14 @@ def onnx_inputs(batch: GraphBatch) -> dict[str, np.ndarray]:
 
 def _dynamic_axes(mode_scores: bool) -> dict[str, dict[int, str]]:
     axes: dict[str, dict[int, str]] = {
-        n: {0: "agents" if n.startswith("agent") else "lanes"} for n in NODE_INPUTS
+        n: {0: "agents" if n.startswith("agent.") else "lanes"} for n in NODE_INPUTS
     }
     for r in RELATIONS:
         low = r.lower()
-        axes[f"{low}_edge_index"] = {1: f"{low}_edges"}
-        axes[f"{low}_ptr"] = {0: f"{low}_targets_plus_1"}
-        axes[f"{low}_kind"] = {0: f"{low}_edges"}
-        axes[f"{low}_attr"] = {0: f"{low}_edges"}
+        axes[f"{r}.edge_index"] = {1: f"{low}_edges"}
+        axes[f"{r}.ptr"] = {0: f"{low}_targets_plus_1"}
+        axes[f"{r}.kind"] = {0: f"{low}_edges"}
+        axes[f"{r}.attr"] = {0: f"{low}_edges"}
     axes["trajectories"] = {0: "agents"}
     if mode_scores:
         axes["scores"] = {0: "agents"}

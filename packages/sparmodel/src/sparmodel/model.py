@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from sparmodel.attention import GatedGraphAttention
-from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, RELATION_IDS, GraphBatch
+from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, RELATION_IDS, GraphBatch, TensorSet
 from sparmodel.blocking import Blocking, TargetBlocks, map_row_blocks, target_blocks
 from sparmodel.config import ModelConfig
 from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
@@ -151,26 +151,23 @@ class SparSceneModel(nn.Module):
         blocks = target_blocks(es.ptr, es.edge_index[1], blocking.edges, heads)
         return es.edge_index, es.ptr, emb, blocks
 
+    @staticmethod
+    def _encode_nodes(
+        encoder: AgentEncoder | LaneEncoder, nodes: TensorSet, rows: int | None
+    ) -> torch.Tensor:
+        """``encoder`` on the fields it names (``encoder.inputs``), in blocks of ``rows``."""
+        names = encoder.inputs
+        return map_row_blocks(
+            lambda *t: encoder(**dict(zip(names, t, strict=True))),
+            [nodes[n] for n in names],
+            rows,
+        )
+
     def encode(self, batch: GraphBatch) -> torch.Tensor:
         """Decoder input ``[Na, 3 * hidden]``: agent feature after encoder, after L2A, after A2A."""
-        blocking = self._blocking(batch.agent_history.device)
-        h_agent = map_row_blocks(
-            self.agent_encoder,
-            (batch.agent_history, batch.agent_static, batch.agent_type),
-            blocking.rows,
-        )
-        h_lane = map_row_blocks(
-            self.lane_encoder,
-            (
-                batch.lane_points,
-                batch.lane_type,
-                batch.lane_signal,
-                batch.lane_speed_limit,
-                batch.lane_stop_sign,
-                batch.lane_interpolating,
-            ),
-            blocking.rows,
-        )
+        blocking = self._blocking(batch.device)
+        h_agent = self._encode_nodes(self.agent_encoder, batch.agents, blocking.rows)
+        h_lane = self._encode_nodes(self.lane_encoder, batch.lanes, blocking.rows)
         if len(self.til):
             ei, ptr, emb, blocks = self._edges(batch, "A2L", blocking)
             for layer in self.til:
@@ -190,7 +187,7 @@ class SparSceneModel(nn.Module):
     def decode(
         self,
         features: torch.Tensor,
-        agent_type: torch.Tensor,
+        object_type: torch.Tensor,
         plan: tuple[torch.Tensor, tuple[int, ...]] | None = None,
     ) -> ModelOutput:
         """Route every agent to its type's decoder (masking by index, no per-agent loop; the
@@ -204,7 +201,7 @@ class SparSceneModel(nn.Module):
         if plan is not None:
             per_type = list(plan[0].split(list(plan[1])))
         else:
-            route = self.decoder_of_type[agent_type.clamp(0, len(DECODER_OF_TYPE) - 1)]
+            route = self.decoder_of_type[object_type.clamp(0, len(DECODER_OF_TYPE) - 1)]
             per_type = [torch.nonzero(route == d).squeeze(1) for d in range(len(DECODER_NAMES))]
         for name, idx in zip(DECODER_NAMES, per_type, strict=True):
             # an empty type still runs once (on no rows), so every decoder takes part in backward
@@ -220,7 +217,7 @@ class SparSceneModel(nn.Module):
         plan = None
         if batch.decoder_order is not None and batch.decoder_counts is not None:
             plan = (batch.decoder_order, batch.decoder_counts)
-        return self.decode(self.encode(batch), batch.agent_type, plan)
+        return self.decode(self.encode(batch), batch.agents.object_type, plan)
 
 
 def count_parameters(model: nn.Module) -> dict[str, int]:

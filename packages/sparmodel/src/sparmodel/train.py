@@ -126,9 +126,9 @@ def train_step(
         out = model(batch)
     lo = trajectory_loss(
         out.trajectories,
-        batch.future,
-        batch.future_valid,
-        batch.visible,
+        batch.agents.future,
+        batch.agents.future_valid,
+        batch.agents.visible,
         out.scores,
         score_weight=score_weight,
     )
@@ -183,10 +183,11 @@ def evaluate_loss(
                 out = model(batch)
         else:
             out = model(batch)
-        sup = supervised_mask(batch.visible, batch.future_valid)
+        sup = supervised_mask(batch.agents.visible, batch.agents.future_valid)
         idx = torch.nonzero(sup).squeeze(1)
         traj = out.trajectories.index_select(0, idx).float()
-        fut, fv = batch.future.index_select(0, idx), batch.future_valid.index_select(0, idx)
+        a = batch.agents
+        fut, fv = a.future.index_select(0, idx), a.future_valid.index_select(0, idx)
         if idx.numel() == 0:
             continue
         sums[0] += float(per_mode_errors(traj, fut, fv).min(-1).values.sum())

@@ -9,14 +9,12 @@ Loading uses ``allow_pickle=False``, so reading a batch file can never run code.
 
 from __future__ import annotations
 
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
-from scenegraph.graph import AgentNodes, LaneNodes, Relation, SceneGraph
+from scenegraph.graph import NodeSet, Relation, SceneGraph
+from scenegraph.schema import CSR_FIELDS, SCHEMA
 from womd_io.atomic import atomic_path
-
-_REL_FIELDS = ("indptr", "indices", "kind", "attr")
 
 
 def save_graph(g: SceneGraph, path: str | Path) -> Path:
@@ -27,13 +25,12 @@ def save_graph(g: SceneGraph, path: str | Path) -> Path:
         "agent_scene": g.agent_scene,
         "lane_scene": g.lane_scene,
     }
-    for f in fields(AgentNodes):
-        arrays[f"agents/{f.name}"] = getattr(g.agents, f.name)
-    for f in fields(LaneNodes):
-        arrays[f"lanes/{f.name}"] = getattr(g.lanes, f.name)
+    for key, nodes in (("agents", g.agents), ("lanes", g.lanes)):
+        arrays |= {f"{key}/{n}": a for n, a in nodes.arrays.items()}
     for name, rel in g.relations.items():
-        for rf in _REL_FIELDS:
-            arrays[f"rel/{name}/{rf}"] = getattr(rel, rf)
+        arrays[f"rel/{name}/indptr"] = rel.indptr
+        arrays[f"rel/{name}/indices"] = rel.indices
+        arrays |= {f"rel/{name}/{n}": a for n, a in rel.arrays.items()}
         arrays[f"rel/{name}/meta"] = np.asarray([rel.src, rel.dst], dtype=np.str_)
     with atomic_path(path, suffix=".tmp.npz") as tmp:
         np.savez(tmp, **arrays)  # type: ignore[arg-type]
@@ -54,15 +51,15 @@ def load_graph(path: str | Path) -> SceneGraph:
                 raise ValueError(f"{path}: graph file has no field {key!r}")
             return z[key]
 
-        agents = AgentNodes(**{f.name: get(f"agents/{f.name}") for f in fields(AgentNodes)})
-        lanes = LaneNodes(**{f.name: get(f"lanes/{f.name}") for f in fields(LaneNodes)})
+        agents = NodeSet(SCHEMA.agents, {n: get(f"agents/{n}") for n in SCHEMA.agents.names})
+        lanes = NodeSet(SCHEMA.lanes, {n: get(f"lanes/{n}") for n in SCHEMA.lanes.names})
         names = sorted({k.split("/")[1] for k in keys if k.startswith("rel/")})
         relations = {}
         for name in names:
             src, dst = (str(s) for s in get(f"rel/{name}/meta"))
-            relations[name] = Relation(
-                src=src, dst=dst, **{f: get(f"rel/{name}/{f}") for f in _REL_FIELDS}
-            )
+            csr = [get(f"rel/{name}/{n}") for n in CSR_FIELDS.names]
+            edge = {n: get(f"rel/{name}/{n}") for n in SCHEMA.edges.names}
+            relations[name] = Relation(src, dst, csr[0], csr[1], spec=SCHEMA.edges, **edge)
         return SceneGraph(
             scenario_ids=tuple(str(s) for s in get("scenario_ids")),
             agents=agents,

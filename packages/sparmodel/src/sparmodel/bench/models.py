@@ -94,6 +94,6 @@ def make_forward(model: SparSceneModel, batch: object, dtype: str = "fp32"):  # 
     def fwd():  # noqa: ANN202
         with torch.autocast(device_type=dev_type, dtype=amp):
             feats = model.encode(batch)  # type: ignore[arg-type]
-        return model.decode(feats.float(), batch.agent_type)  # type: ignore[attr-defined]
+        return model.decode(feats.float(), batch.agents.object_type)  # type: ignore[attr-defined]
 
     return fwd

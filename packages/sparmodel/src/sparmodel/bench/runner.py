@@ -192,7 +192,7 @@ def _bf16_check(model: torch.nn.Module, batch: GraphBatch) -> dict[str, Any]:
         "max_displacement_m": float(diff.max()) if diff.numel() else 0.0,
         "mean_displacement_m": float(diff.mean()) if diff.numel() else 0.0,
     }
-    fut, valid = batch.future.float(), batch.future_valid
+    fut, valid = batch.agents.future.float(), batch.agents.future_valid
     sel = valid.any(dim=1)
     if bool(sel.any()):
 
