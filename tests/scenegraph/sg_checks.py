@@ -5,14 +5,16 @@ from __future__ import annotations
 import numpy as np
 from scenegraph.config import GraphConfig
 from scenegraph.graph import SceneGraph
+from scenegraph.schema import SCHEMA
 
 #: the trailing sizes the tests' graphs have (H = 11 history steps and lane points, F = 80)
 DIMS = GraphConfig()
 
 
 def check_invariants(g: SceneGraph) -> None:
-    """Every invariant of :meth:`SceneGraph.validate` (raises naming the one broken)."""
-    g.validate(DIMS)
+    """Every invariant of :meth:`SceneGraph.validate` against this version's schema (raises
+    :class:`~scenegraph.graph.GraphInvariantError` naming the one broken)."""
+    g.validate(DIMS, SCHEMA)
 
 
 def assert_graphs_equal(a: SceneGraph, b: SceneGraph) -> None:

@@ -13,7 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scenegraph.build import build_scene_graph
-from scenegraph.cache import CacheError, GraphCache, build_cache, open_cache, read_manifest
+from scenegraph.cache import (
+    SCHEMA_VERSION,
+    CacheError,
+    GraphCache,
+    build_cache,
+    open_cache,
+    read_manifest,
+)
 from scenegraph.config import GraphConfig
 from scenegraph.verify import verify_caches
 from sg_checks import assert_graphs_equal
@@ -223,23 +230,38 @@ def test_sidecar_records_crc_and_manifest_is_a_view(clean) -> None:  # type: ign
     )
 
 
-def test_old_schema_cache_is_one_line_error(source, clean, tmp_path) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("old", [1, 2])
+def test_old_schema_cache_is_one_line_error(source, clean, tmp_path, old) -> None:  # type: ignore[no-untyped-def]
+    """An older layout (1: no seals; 2: the columns before scenegraph.schema) is one line
+    naming the cache and the exact command that rebuilds it; that command does."""
     import json
+    import shlex
+
+    from scenegraph.cli import app
+    from typer.testing import CliRunner
 
     root, want = clean
     cache = _copy(root, tmp_path / "out")
     m = json.loads((cache / "manifest.json").read_text())
-    m["schema_version"] = 1
+    m["schema_version"] = old
     del m["seal"]
     (cache / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(CacheError, match=r"schema version 1 but this scenegraph reads version 2"):
+    command = (f"scenegraph build {source[0].resolve()} --out {tmp_path / 'out'} "
+               "--radius 8 --strategy OF")  # fmt: skip
+    with pytest.raises(CacheError) as info:
         open_cache(cache)
+    assert str(info.value) == (
+        f"{cache}: schema version {old} but this scenegraph reads version {SCHEMA_VERSION}; "
+        f"rebuild the cache with `{command}`"
+    )
+    assert info.value.exit_code == 4
     for side in cache.glob("shard-*.json"):  # sidecars of the old layout: no seal, no CRC
-        old = json.loads(side.read_text())
-        old["schema_version"] = 1
-        del old["seal"]
-        side.write_text(json.dumps(old))
-    build_cache(source[0], tmp_path / "out", CFG)  # rebuilds every shard in the new layout
+        old_side = json.loads(side.read_text())
+        old_side["schema_version"] = old
+        del old_side["seal"]
+        side.write_text(json.dumps(old_side))
+    result = CliRunner().invoke(app, [*shlex.split(command)[1:], "--no-progress"])
+    assert result.exit_code == 0, result.output  # rebuilds every shard in the new layout
     assert snapshot(tmp_path / "out") == want
 
 

@@ -109,7 +109,8 @@ def test_corrupt_or_old_cache_is_one_line(tmp_path: Path, capsys) -> None:  # ty
     assert code == 4 and f"{cache / 'manifest.json'}: not valid JSON" in line
     (cache / "manifest.json").write_text('{"format": "scenegraph-cache", "schema_version": 1}')
     code, line = _cli(["evaluate", "--baseline", "cv", "--cache", str(cache)], capsys)
-    assert code == 4 and "schema version 1 but this scenegraph reads version 2" in line
+    assert code == 4 and "schema version 1 but this scenegraph reads version 3" in line
+    assert f"rebuild the cache with `scenegraph build SRC --out {tmp_path}`" in line
     argv = ["train", "--cache", str(cache), "--out", str(tmp_path / "run"), "--preset", "tiny"]
     code, line = _cli([*argv, "--no-progress", "--workers", "0", "--device", "cpu"], capsys)
     assert code == 4 and "schema version 1" in line
