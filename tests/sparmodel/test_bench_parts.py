@@ -28,9 +28,9 @@ from sparmodel.bench.timing import LatencyStats, time_interleaved
 
 def _graph_equal(a, b) -> None:
     assert a.scenario_ids == b.scenario_ids
-    for name in a.agents.__dataclass_fields__:
+    for name in a.agents.spec.names:
         np.testing.assert_array_equal(getattr(a.agents, name), getattr(b.agents, name))
-    for name in a.lanes.__dataclass_fields__:
+    for name in a.lanes.spec.names:
         np.testing.assert_array_equal(getattr(a.lanes, name), getattr(b.lanes, name))
     assert set(a.relations) == set(b.relations)
     for k, r in a.relations.items():

@@ -99,13 +99,11 @@ def _perturbed(g: SceneGraph, kind: str, seed: int) -> SceneGraph:
             hist[k, :, :4] += (rng.normal(0.0, 1.0, (hist.shape[1], 4)) * valid).astype(np.float32)
             static = g.agents.static.copy()
             static[k] += rng.uniform(0.2, 0.5, 3).astype(np.float32)
-            part = dataclasses.replace(
-                g, agents=dataclasses.replace(g.agents, history=hist, static=static)
-            )
+            part = dataclasses.replace(g, agents=g.agents.replace(history=hist, static=static))
         else:
             pts = g.lanes.points.copy()
             pts[k] += rng.normal(0.0, 1.0, pts.shape[1:]).astype(np.float32)
-            part = dataclasses.replace(g, lanes=dataclasses.replace(g.lanes, points=pts))
+            part = dataclasses.replace(g, lanes=g.lanes.replace(points=pts))
         copies.append(dataclasses.replace(part, scenario_ids=(f"{g.scenario_ids[0]}-{k}",)))
     return collate(copies)
 

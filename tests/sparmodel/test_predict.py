@@ -159,8 +159,7 @@ def test_real_model_checkpoint_predicts_without_futures(tmp_path) -> None:
     # the test split: no futures at all
     import dataclasses
 
-    a = dataclasses.replace(
-        g.agents,
+    a = g.agents.replace(
         future=np.zeros_like(g.agents.future),
         future_valid=np.zeros_like(g.agents.future_valid),
     )

@@ -328,8 +328,7 @@ def test_cli_refuses_data_without_ground_truth(tmp_path, monkeypatch) -> None:
     assert res.output.startswith("error: scenario tst000: 11 time steps, no ground-truth future")
     # a cache without futures (test split): refused, no OR 0.0000
     g = graph_from_scenario(full)
-    nofut = dataclasses.replace(g, agents=dataclasses.replace(
-        g.agents, future_valid=np.zeros_like(g.agents.future_valid)))  # fmt: skip
+    nofut = dataclasses.replace(g, agents=g.agents.replace(future_valid=np.zeros_like(g.agents.future_valid)))  # fmt: skip
     app = _app(monkeypatch, [full], graphs=[nofut])
     res = CliRunner().invoke(app, ["evaluate", "--baseline", "cv", "--cache", str(tmp_path)])
     assert res.exit_code == 1 and "no ground-truth futures" in res.output

@@ -68,7 +68,7 @@ def test_nan_loss_stops_with_epoch_step_and_scenes(tmp_path, small_graphs):
     fut = bad.agents.future.copy()
     vis = np.flatnonzero(bad.agents.visible)[0]
     fut[vis, 3] = np.nan
-    bad_agents = dataclasses.replace(bad.agents, future=fut)
+    bad_agents = bad.agents.replace(future=fut)
     bad = dataclasses.replace(bad, agents=bad_agents)
     good = SceneDataset(small_graphs)
     train(_cfg(tmp_path, epochs=3, stop_after=1), good)

@@ -3,7 +3,8 @@ artifact readable with pyarrow and numpy alone (no torch at import time).
 
 Modules (one concept each)::
 
-    graph      SceneGraph, AgentNodes, LaneNodes, Relation, EdgeKind (the data contract)
+    schema     the data layout, declared once: every field of every node set and relation
+    graph      SceneGraph (validate()), NodeSet, Relation, EdgeKind (the data contract)
     config     GraphConfig (frozen; presets "paper", "ablation"; config_hash())
     build      build_scene_graph(scenario, config) -> SceneGraph
     scene_input  SceneInput: the arrays the build reads (from a Scenario or Parquet columns)

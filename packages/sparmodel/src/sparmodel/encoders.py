@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from scenegraph.schema import RELATIONS, EdgeKind
 from torch import nn
 
 from sparmodel.config import ModelConfig
@@ -19,8 +20,8 @@ from sparmodel.config import ModelConfig
 NUM_OBJECT_TYPES = 5  # WOMD ObjectType codes 0..4 (UNSET, VEHICLE, PEDESTRIAN, CYCLIST, OTHER)
 NUM_LANE_TYPES = 4  # WOMD LaneCenter.LaneType 0..3
 NUM_SIGNAL_STATES = 9  # WOMD TrafficSignalLaneState.State 0..8
-NUM_EDGE_KINDS = 5  # scenegraph.graph.EdgeKind 0..4
-NUM_RELATIONS = 5  # scenegraph.graph.RELATIONS
+NUM_EDGE_KINDS = len(EdgeKind)  # scenegraph.schema.EdgeKind 0..4
+NUM_RELATIONS = len(RELATIONS)  # scenegraph.schema.RELATION_SPECS
 
 
 def mlp(d_in: int, d_hidden: int, d_out: int, dropout: float = 0.0) -> nn.Sequential:
