@@ -13,7 +13,7 @@ from scenegraph.build import build_scene_graph
 from scenegraph.cache import cache_schema
 from scenegraph.cache_schema import cache_shapes
 from scenegraph.config import GraphConfig
-from scenegraph.graph import GraphInvariantError, NodeSet, SceneGraph
+from scenegraph.graph import Check, GraphInvariantError, NodeSet, SceneGraph
 from scenegraph.schema import CSR_FIELDS, F32, SCHEMA, Dim, Field, FieldSet, GraphSchema, Lead
 from sg_checks import DIMS, assert_graphs_equal
 from sg_scenes import random_scenario
@@ -184,13 +184,15 @@ def test_validate_names_the_broken_invariant(graph: SceneGraph, case: str) -> No
         bad.validate(DIMS)
     assert str(info.value).startswith(f"scene graph ['{graph.scenario_ids[0]}']: ")
     assert "\n" not in str(info.value)
-    # what indexing needs is also checked alone (the cache's read check); the rest is not
-    structural = {"dtype", "shape", "relations", "CSR", "sender range", "kind dtype"}
-    if case in structural:
-        with pytest.raises(GraphInvariantError):
-            bad.validate(DIMS, structure_only=True)
-    else:
-        bad.validate(DIMS, structure_only=True)
+    # each level catches its own invariants and those below it, and none above
+    levels = {"relations": Check.CSR, "CSR": Check.CSR, "sender range": Check.CSR,
+              "dtype": Check.LAYOUT, "shape": Check.LAYOUT, "kind dtype": Check.LAYOUT}  # fmt: skip
+    for level in Check:
+        if level >= levels.get(case, Check.FULL):
+            with pytest.raises(GraphInvariantError, match=message):
+                bad.validate(DIMS, level=level)
+        else:
+            bad.validate(DIMS, level=level)
 
 
 def test_validate_visible_senders_and_trailing_dims() -> None:
@@ -251,9 +253,9 @@ def test_formats_doc_lists_every_column() -> None:
             for col in cells[0].replace("`", "").split(","):
                 rows[col.strip()] = cells[1].split(" ")[0]
     arrow = cache_schema(CFG)
-    for col, owner, f in SCHEMA.columns():
+    for col, owner, f, _ in SCHEMA.columns():
         key = col if owner in ("agent", "lane") else f"<R>.{f.name}"
         assert rows.get(key) == f.storage_dtype.name, (col, rows.get(key))
         assert arrow.field(col).type.value_type == pa.from_numpy_dtype(f.storage_dtype)
     documented = {k for k in rows if k.startswith(("agent.", "lane."))}
-    assert documented == {c for c, o, _ in SCHEMA.columns() if o in ("agent", "lane")}
+    assert documented == {c for c, o, _, _ in SCHEMA.columns() if o in ("agent", "lane")}

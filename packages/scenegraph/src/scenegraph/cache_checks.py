@@ -6,9 +6,10 @@
 * :func:`check_scene` and :func:`check_graph`: the cheap structural check every scene read runs
   before its arrays are used: Arrow validation of the single-row batch, the sidecar's id and
   node and edge counts, every column's length (from the schema), then, on the converted graph,
-  :meth:`~scenegraph.graph.SceneGraph.validate` with ``structure_only``: dtypes and shapes, per
-  relation ``indptr`` (over receivers) starting at 0, non-decreasing, ending at the edge count,
-  and ``indices`` inside the sender node set. A corrupt shard therefore raises
+  :meth:`~scenegraph.graph.SceneGraph.validate` at ``Check.CSR``: per relation ``indptr``
+  (over receivers) starting at 0, non-decreasing, ending at the edge count, and ``indices``
+  inside the sender node set (dtypes and shapes hold by construction: the reader makes every
+  array with the schema's). A corrupt shard therefore raises
   :class:`CacheError` naming the file and scene, never an out-of-range index deep inside a
   model. Float payloads are covered only by the CRC-32C (``open_cache(..., verify=True)``,
   ``scenegraph verify``).
@@ -27,7 +28,7 @@ from womd_io.errors import ExitCode, IntegrityError
 from womd_io.integrity import Crc32c, read_json, write_json
 
 from scenegraph.config import GraphConfig
-from scenegraph.graph import GraphInvariantError, SceneGraph
+from scenegraph.graph import Check, GraphInvariantError, SceneGraph
 from scenegraph.schema import SCHEMA, GraphSchema, Lead
 
 SEAL = "seal"
@@ -96,13 +97,11 @@ def _check_lengths(
     schema: GraphSchema,
 ) -> None:
     nodes = {schema.agents.name: counts.num_agents, schema.lanes.name: counts.num_lanes}
-    for name, owner, f in schema.columns():
-        if f.lead is Lead.NODES:
-            lead = nodes[owner]
-        elif f.lead is Lead.ROW_POINTERS:  # CSR over receivers: indptr [N_dst + 1]
-            lead = nodes[schema.relation(owner).dst] + 1
-        else:
-            lead = counts.num_edges[owner]
+    for name, _, f, count in schema.columns():
+        if f.lead is Lead.EDGES:
+            lead = counts.num_edges[count]
+        else:  # nodes, or the CSR over receivers: indptr [N_dst + 1]
+            lead = nodes[count] + (f.lead is Lead.ROW_POINTERS)
         want = lead * math.prod(shapes[name])
         got = len(cols[name].values)
         if got != want:
@@ -143,11 +142,11 @@ def check_scene(
 def check_graph(
     g: SceneGraph, where: str, config: GraphConfig, schema: GraphSchema = SCHEMA
 ) -> None:
-    """:meth:`SceneGraph.validate` (structure: dtypes, shapes, CSR pointers, sender ranges) as a
+    """:meth:`SceneGraph.validate` at ``Check.CSR`` (row pointers, sender ranges) as a
     :class:`CacheError` naming ``where``, so a corrupt shard never reaches a model as an
-    out-of-range index. Cost: O(nodes + edges), vectorised."""
+    out-of-range index. Cost: O(edges), vectorised."""
     try:
-        g.validate(config, schema, structure_only=True)
+        g.validate(config, schema, level=Check.CSR)
     except GraphInvariantError as exc:
         raise _fail(where, exc.detail) from None
 

@@ -36,14 +36,14 @@ MANIFEST = "manifest.json"
 
 def cache_shapes(cfg: GraphConfig, schema: GraphSchema = SCHEMA) -> dict[str, tuple[int, ...]]:
     """Trailing shape of every array column (the leading dimension is the node/edge count)."""
-    return {col: f.tail_shape(cfg) for col, _, f in schema.columns()}
+    return {c.name: c.field.tail_shape(cfg) for c in schema.columns()}
 
 
 def _layout(schema: GraphSchema) -> dict[str, dict[str, Any]]:
     return {
         col: {"dtype": f.dtype.name, "stored": f.storage_dtype.name, "lead": f.lead.value,
               "meaning": f.meaning, **({"channels": list(f.channels)} if f.channels else {})}
-        for col, _, f in schema.columns()
+        for col, _, f, _ in schema.columns()
     }  # fmt: skip
 
 
@@ -56,7 +56,7 @@ def cache_schema(cfg: GraphConfig, schema: GraphSchema = SCHEMA) -> pa.Schema:
     ]
     cols += [
         pa.field(col, pa.list_(pa.from_numpy_dtype(f.storage_dtype)), nullable=False)
-        for col, _, f in schema.columns()
+        for col, _, f, _ in schema.columns()
     ]
     meta = {
         "format": FORMAT_NAME,
@@ -100,7 +100,7 @@ def graph_to_batch(
         pa.array([g.agents.num_nodes], pa.int32()),
         pa.array([g.lanes.num_nodes], pa.int32()),
     ]
-    for _, owner, f in layout.columns():
+    for _, owner, f, _ in layout.columns():
         values = _owner_arrays(g, owner, f).astype(f.storage_dtype, copy=False)
         cols.append(_list(values, pa.from_numpy_dtype(f.storage_dtype)))
     return pa.RecordBatch.from_arrays(cols, schema=schema)

@@ -17,6 +17,7 @@ the lane it continues (the paper leaves the direction open; ``docs/design.md`` f
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -42,6 +43,14 @@ from scenegraph.schema import (
 )
 
 Array = npt.NDArray[Any]
+
+
+class Check(enum.IntEnum):
+    """How much :meth:`SceneGraph.validate` checks; each level includes the ones below it."""
+
+    CSR = 1  # the schema's relations with their endpoints, CSR row pointers, senders in range
+    LAYOUT = 2  # + every field's dtype and shape as the schema declares them
+    FULL = 3  # + finite floats, sorted unique rows, no self loops, visibility, scene indices
 
 
 class GraphInvariantError(ValueError):
@@ -230,6 +239,12 @@ class SceneGraph:
     def schema(self) -> GraphSchema:
         """The layout of this graph: its node sets' and edges' fields, the schema's relations."""
         edges = next(iter(self.relations.values())).spec if self.relations else SCHEMA.edges
+        if (
+            self.agents.spec is SCHEMA.agents
+            and self.lanes.spec is SCHEMA.lanes
+            and edges is SCHEMA.edges
+        ):
+            return SCHEMA
         return GraphSchema(agents=self.agents.spec, lanes=self.lanes.spec, edges=edges,
                            relations=SCHEMA.relations)  # fmt: skip
 
@@ -238,28 +253,27 @@ class SceneGraph:
         dims: HasDims | None = None,
         schema: GraphSchema | None = None,
         *,
-        structure_only: bool = False,
+        level: Check = Check.FULL,
     ) -> None:
         """Raise :class:`GraphInvariantError` naming the broken invariant, else return.
 
-        Checks every field's dtype and shape against ``schema`` (default: :attr:`schema`;
-        trailing :class:`~scenegraph.schema.Dim` sizes only when ``dims``, a ``GraphConfig``,
-        is given), finite floats, and per relation: sender/receiver sets, a CSR row pointer over
-        the receivers, senders in range, sorted and unique within each row, no self loops,
-        ``L2A``/``A2A`` received and ``A2A`` sent by visible agents only. Cost: O(nodes + edges),
-        vectorised. ``structure_only``: only the fields, dtypes, shapes, CSR pointers and sender
-        ranges (what indexing needs), as the cache's read check uses it.
+        ``schema``: the layout to check against (default: :attr:`schema`); ``dims`` (a
+        ``GraphConfig``): also check the trailing :class:`~scenegraph.schema.Dim` sizes;
+        ``level``: how much (:class:`Check`; the cache's read check uses ``Check.CSR``, as its
+        reader makes every array with the schema's dtype and shape). Cost: O(nodes + edges),
+        vectorised.
         """
         sch = schema if schema is not None else self.schema
         n = {sch.agents.name: self.agents.num_nodes, sch.lanes.name: self.lanes.num_nodes}
         where = f"scene graph {list(self.scenario_ids[:3])}"
-        _check_nodes(self, sch, n, dims, where, structure_only)
+        if level >= Check.LAYOUT:
+            _check_nodes(self, sch, n, dims, where, level)
         if set(self.relations) != {r.name for r in sch.relations}:
             have, want = sorted(self.relations), [r.name for r in sch.relations]
             raise _fail(where, "relations", f"{have}, the schema has {want}")
         for spec in sch.relations:
-            _check_relation(self.relations[spec.name], spec, sch, n, dims, where, structure_only)
-        if not structure_only:
+            _check_relation(self.relations[spec.name], spec, sch, n, dims, where, level)
+        if level >= Check.FULL:
             _check_visibility(self, where)
 
 
@@ -275,34 +289,29 @@ def _check_fields(
     where: str,
     finite: bool,
 ) -> None:
-    """dtype, leading size and trailing shape of every field, and (``finite``) finite floats."""
-    if arrays.spec.names != tuple(arrays.arrays):
-        raise _fail(where, "fields", f"{list(arrays.arrays)}, schema {list(arrays.spec.names)}")
+    """dtype, leading size and trailing shape of every field, and (``finite``) finite floats.
+    (Names and their order are the spec's: the containers ensure it on construction.)"""
+    data = arrays.arrays
     for f in arrays.spec.fields:
-        a = arrays.arrays[f.name]
-        name = f"{label}.{f.name}"
+        a = data[f.name]
         if a.dtype != f.dtype:
-            raise _fail(where, "dtype", f"{name} is {a.dtype}, the schema says {f.dtype}")
-        want = [lead[f.lead], *(d if isinstance(d, int) else None for d in f.tail)]
-        if dims is not None:
-            want = [lead[f.lead], *f.tail_shape(dims)]
-        if a.ndim != len(want) or any(
-            w is not None and w != s for w, s in zip(want, a.shape, strict=True)
+            raise _fail(where, "dtype", f"{label}.{f.name} is {a.dtype}, the schema says {f.dtype}")
+        want = (lead[f.lead], *(f.fixed_tail if dims is None else f.tail_shape(dims)))
+        shape = a.shape
+        if len(shape) != len(want) or any(
+            w is not None and w != s for w, s in zip(want, shape, strict=True)
         ):
             shown = tuple("*" if w is None else w for w in want)
-            raise _fail(where, "shape", f"{name} has shape {a.shape}, expected {shown}")
+            raise _fail(where, "shape", f"{label}.{f.name} has shape {shape}, expected {shown}")
         if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
-            raise _fail(where, "finite", f"{name} holds non-finite values")
+            raise _fail(where, "finite", f"{label}.{f.name} holds non-finite values")
 
 
 def _check_nodes(
-    g: SceneGraph,
-    sch: GraphSchema,
-    n: dict[str, int],
-    dims: HasDims | None,
-    where: str,
-    structure_only: bool,
-) -> None:
+    g: SceneGraph, sch: GraphSchema, n: dict[str, int], dims: HasDims | None, where: str,
+    level: Check,
+) -> None:  # fmt: skip
+    full = level >= Check.FULL
     for nodes, spec, scene in (
         (g.agents, sch.agents, g.agent_scene),
         (g.lanes, sch.lanes, g.lane_scene),
@@ -313,30 +322,21 @@ def _check_nodes(
                 "schema",
                 f"node set {nodes.spec.name!r} differs from the schema's {spec.name!r}",
             )
-        _check_fields(nodes, spec.name, {Lead.NODES: n[spec.name]}, dims, where, not structure_only)
+        _check_fields(nodes, spec.name, {Lead.NODES: n[spec.name]}, dims, where, full)
         if scene.shape != (n[spec.name],):
             raise _fail(
                 where,
                 "scene index",
                 f"{spec.name}_scene has shape {scene.shape}, expected ({n[spec.name]},)",
             )
-        if (
-            not structure_only
-            and scene.size
-            and not (0 <= scene.min() and scene.max() < g.num_scenes)
-        ):
+        if full and scene.size and not (0 <= scene.min() and scene.max() < g.num_scenes):
             raise _fail(where, "scene index", f"{spec.name}_scene outside [0, {g.num_scenes})")
 
 
 def _check_relation(
-    r: Relation,
-    spec: RelationSpec,
-    sch: GraphSchema,
-    n: dict[str, int],
-    dims: HasDims | None,
-    where: str,
-    structure_only: bool,
-) -> None:
+    r: Relation, spec: RelationSpec, sch: GraphSchema, n: dict[str, int], dims: HasDims | None,
+    where: str, level: Check,
+) -> None:  # fmt: skip
     name = spec.name
     if (r.src, r.dst) != (spec.src, spec.dst):
         raise _fail(
@@ -344,8 +344,6 @@ def _check_relation(
             "endpoints",
             f"{name} is {r.src} -> {r.dst}, the schema says {spec.src} -> {spec.dst}",
         )
-    if r.spec is not sch.edges and r.spec != sch.edges:
-        raise _fail(where, "schema", f"{name}: its edge fields differ from the schema's")
     for f, a in ((CSR_FIELDS["indptr"], r.indptr), (CSR_FIELDS["indices"], r.indices)):
         if a.dtype != f.dtype or a.ndim != 1:
             raise _fail(
@@ -364,11 +362,19 @@ def _check_relation(
             f"{name}.indptr is not a row pointer over {n[r.dst]} receivers and {e} edges",
         )
     if e and (int(indices.min()) < 0 or int(indices.max()) >= n[r.src]):
-        raise _fail(where, "sender range", f"{name}.indices outside [0, {n[r.src]}) "
-                    f"(min {int(indices.min())}, max {int(indices.max())})")  # fmt: skip
+        raise _fail(
+            where,
+            "sender range",
+            f"{name}.indices outside [0, {n[r.src]}) "
+            f"(min {int(indices.min())}, max {int(indices.max())})",
+        )
+    if level < Check.LAYOUT:
+        return
+    if r.spec is not sch.edges and r.spec != sch.edges:
+        raise _fail(where, "schema", f"{name}: its edge fields differ from the schema's")
     lead = {Lead.EDGES: e, Lead.ROW_POINTERS: n[r.dst] + 1}
-    _check_fields(r, name, lead, dims, where, not structure_only)
-    if structure_only or not e:
+    _check_fields(r, name, lead, dims, where, level >= Check.FULL)
+    if level < Check.FULL or not e:
         return
     rows = r.targets()
     if not np.all(np.diff(rows * max(n[r.src], 1) + indices) > 0):
@@ -393,6 +399,7 @@ __all__ = [
     "FUTURE_STEPS",
     "HISTORY_STEPS",
     "RELATIONS",
+    "Check",
     "EdgeKind",
     "GraphInvariantError",
     "NodeSet",

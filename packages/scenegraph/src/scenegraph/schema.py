@@ -19,9 +19,9 @@ numpy only (no torch). Graph semantics (frames, edge directions): ``docs/design.
 from __future__ import annotations
 
 import enum
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -90,6 +90,8 @@ class Field:
     lead: Lead = Lead.NODES
     stored: np.dtype[Any] | None = None
     channels: tuple[str, ...] = ()
+    #: the trailing shape with ``None`` for every Dim (what can be checked without a config)
+    fixed_tail: tuple[int | None, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier() or self.name.startswith("_"):
@@ -106,6 +108,8 @@ class Field:
             raise ValueError(
                 f"Field {self.name}: {len(self.channels)} channels for tail {self.tail}"
             )
+        fixed = tuple(None if isinstance(d, Dim) else d for d in self.tail)
+        object.__setattr__(self, "fixed_tail", fixed)
 
     @property
     def storage_dtype(self) -> np.dtype[Any]:
@@ -126,6 +130,7 @@ class FieldSet:
     fields: tuple[Field, ...]
     meaning: str = ""
     _by_name: Mapping[str, Field] = field(init=False, repr=False, compare=False)
+    _names: tuple[str, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         by_name = {f.name: f for f in self.fields}
@@ -135,10 +140,11 @@ class FieldSet:
             )
             raise ValueError(f"FieldSet {self.name}: duplicate field(s) {dup}")
         object.__setattr__(self, "_by_name", by_name)
+        object.__setattr__(self, "_names", tuple(by_name))
 
     @property
     def names(self) -> tuple[str, ...]:
-        return tuple(f.name for f in self.fields)
+        return self._names
 
     def __getitem__(self, name: str) -> Field:
         return self._by_name[name]
@@ -248,6 +254,18 @@ RELATION_SPECS: tuple[RelationSpec, ...] = (
 )  # fmt: skip
 
 
+class Column(NamedTuple):
+    """One array column of a graph: ``name`` (``agent.history``, ``A2L.indptr``), ``owner``
+    (the node set or relation), ``field``, and ``sized_by``: the node set whose size leads it
+    (``Lead.NODES``: the owner; ``Lead.ROW_POINTERS``: the receivers, plus one) or, for
+    ``Lead.EDGES``, the relation."""
+
+    name: str
+    owner: str
+    field: Field
+    sized_by: str
+
+
 @dataclass(frozen=True)
 class GraphSchema:
     """The layout of a scene graph: its two node sets, the per-edge fields and the relations."""
@@ -256,6 +274,16 @@ class GraphSchema:
     lanes: FieldSet = LANE_FIELDS
     edges: FieldSet = EDGE_FIELDS
     relations: tuple[RelationSpec, ...] = RELATION_SPECS
+    _columns: tuple[Column, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        cols = [Column(f"{fs.name}.{f.name}", fs.name, f, fs.name)
+                for fs in (self.agents, self.lanes) for f in fs.fields]  # fmt: skip
+        for rel in self.relations:
+            for f in CSR_FIELDS.fields + self.edges.fields:
+                count = rel.dst if f.lead is Lead.ROW_POINTERS else rel.name
+                cols.append(Column(f"{rel.name}.{f.name}", rel.name, f, count))
+        object.__setattr__(self, "_columns", tuple(cols))
 
     def node_sets(self) -> dict[str, FieldSet]:
         """``{"agent": ..., "lane": ...}``: the node sets by the name relations use."""
@@ -267,17 +295,11 @@ class GraphSchema:
                 return r
         raise KeyError(f"no relation {name!r} in the schema ({[r.name for r in self.relations]})")
 
-    def columns(self) -> Iterator[tuple[str, str, Field]]:
-        """``(column, owner, field)`` of every array, in the cache's column order: the agent and
-        lane fields (``agent.history``), then per relation the CSR and the edge fields
-        (``A2L.indptr``, ``A2L.indices``, ``A2L.kind``, ``A2L.attr``); ``owner`` is the node set
-        or the relation name."""
-        for fs in (self.agents, self.lanes):
-            for f in fs.fields:
-                yield f"{fs.name}.{f.name}", fs.name, f
-        for rel in self.relations:
-            for f in CSR_FIELDS.fields + self.edges.fields:
-                yield f"{rel.name}.{f.name}", rel.name, f
+    def columns(self) -> tuple[Column, ...]:
+        """Every array as a :class:`Column`, in the cache's column order: the agent and lane
+        fields (``agent.history``), then per relation the CSR and the edge fields
+        (``A2L.indptr``, ``A2L.indices``, ``A2L.kind``, ``A2L.attr``)."""
+        return self._columns
 
     def with_fields(self, node_set: str, *extra: Field) -> GraphSchema:
         """A new schema whose ``node_set`` (``agent``, ``lane`` or ``edge``) has ``extra`` added."""
@@ -300,6 +322,7 @@ __all__ = [
     "AGENT_FIELDS",
     "AGENT_HISTORY_FEATURES",
     "CSR_FIELDS",
+    "Column",
     "EDGE_FEATURES",
     "EDGE_FIELDS",
     "FUTURE_STEPS",
