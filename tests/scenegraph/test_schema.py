@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -242,9 +243,7 @@ def test_copy_round_trip(graph: SceneGraph) -> None:
 
 def test_formats_doc_lists_every_column() -> None:
     """docs/formats.md's shard table names every column of the schema with its stored type."""
-    from conftest import REPO_ROOT
-
-    text = (REPO_ROOT / "docs" / "formats.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "formats.md").read_text()
     table = text.split("### Shard file schema", 1)[1].split("###", 1)[0]
     rows = {}
     for line in table.splitlines():
