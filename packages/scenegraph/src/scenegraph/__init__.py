@@ -3,7 +3,8 @@ artifact readable with pyarrow and numpy alone (no torch at import time).
 
 Modules (one concept each)::
 
-    graph      SceneGraph, AgentNodes, LaneNodes, Relation, EdgeKind (the data contract)
+    schema     the data layout, declared once: every field of every node set and relation
+    graph      SceneGraph (validate()), NodeSet, Relation, EdgeKind (the data contract)
     config     GraphConfig (frozen; presets "paper", "ablation"; config_hash())
     build      build_scene_graph(scenario, config) -> SceneGraph
     scene_input  SceneInput: the arrays the build reads (from a Scenario or Parquet columns)
@@ -23,7 +24,7 @@ Modules (one concept each)::
 
 Public API (``from scenegraph import ...``; everything else is internal)::
 
-    GraphConfig, build_scene_graph, SceneInput, SceneGraph, AgentNodes, LaneNodes, Relation,
+    GraphConfig, build_scene_graph, SceneInput, SceneGraph, NodeSet, Relation, GraphSchema, SCHEMA, Field,
     EdgeKind, RELATIONS, collate, build_cache, write_shard, open_cache, GraphCache, CacheError,
     OnError, open_shard_file, batch_to_graph, read_manifest, SCHEMA_VERSION, verify_caches,
     VerifyReport, to_scipy, to_networkx, to_pyg, edge_counts, EDGE_COUNT_COLUMNS, compute_stats,
@@ -58,8 +59,17 @@ if TYPE_CHECKING:
     from scenegraph.collate import collate
     from scenegraph.config import GraphConfig
     from scenegraph.export import to_networkx, to_pyg, to_scipy
-    from scenegraph.graph import RELATIONS, AgentNodes, EdgeKind, LaneNodes, Relation, SceneGraph
+    from scenegraph.graph import Check, GraphInvariantError, NodeSet, Relation, SceneGraph
     from scenegraph.scene_input import SceneInput
+    from scenegraph.schema import (
+        RELATIONS,
+        SCHEMA,
+        EdgeKind,
+        Field,
+        FieldSet,
+        GraphSchema,
+        RelationSpec,
+    )
     from scenegraph.stats import EDGE_COUNT_COLUMNS, EdgeStats, Setting, compute_stats, edge_counts
     from scenegraph.verify import VerifyReport, verify_caches
 
@@ -75,8 +85,12 @@ _EXPORTS = {
     "GraphConfig": "scenegraph.config",
     **dict.fromkeys(("to_networkx", "to_pyg", "to_scipy"), "scenegraph.export"),
     **dict.fromkeys(
-        ("RELATIONS", "AgentNodes", "EdgeKind", "LaneNodes", "Relation", "SceneGraph"),
+        ("Check", "GraphInvariantError", "NodeSet", "Relation", "SceneGraph"),
         "scenegraph.graph",
+    ),
+    **dict.fromkeys(
+        ("RELATIONS", "SCHEMA", "EdgeKind", "Field", "FieldSet", "GraphSchema", "RelationSpec"),
+        "scenegraph.schema",
     ),
     "SceneInput": "scenegraph.scene_input",
     **dict.fromkeys(
@@ -91,16 +105,22 @@ export_lazily(__name__, _EXPORTS)
 __all__ = [
     "EDGE_COUNT_COLUMNS",
     "RELATIONS",
+    "SCHEMA",
     "SCHEMA_VERSION",
-    "AgentNodes",
+    "Check",
     "CacheError",
     "EdgeKind",
     "EdgeStats",
+    "Field",
+    "FieldSet",
     "GraphCache",
     "GraphConfig",
-    "LaneNodes",
+    "GraphInvariantError",
+    "GraphSchema",
+    "NodeSet",
     "OnError",
     "Relation",
+    "RelationSpec",
     "SceneGraph",
     "SceneInput",
     "Setting",
