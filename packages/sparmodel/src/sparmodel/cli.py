@@ -70,7 +70,16 @@ def train(
     hidden: Annotated[
         int | None, typer.Option(help="Override the hidden size (ModelConfig.hidden).")
     ] = None,
-    epochs: Annotated[int | None, _opt("epochs", "Epochs of the cosine schedule.")] = None,
+    epochs: Annotated[
+        int | None, _opt("epochs", "Epochs of the cosine schedule (0: no epoch end).")
+    ] = None,
+    max_steps: Annotated[
+        int | None, _opt("max_steps", "End after this many optimiser steps in all.")
+    ] = None,
+    time_budget_s: Annotated[
+        float | None,
+        _opt("time_budget_s", "End after this many seconds of training (not validation)."),
+    ] = None,
     batch_scenes: Annotated[
         int | None, _opt("batch_scenes", "Scenes per batch (per rank).")
     ] = None,
@@ -80,6 +89,9 @@ def train(
     lr: Annotated[float | None, _opt("lr", "AdamW learning rate.")] = None,
     weight_decay: Annotated[float | None, _opt("weight_decay", "AdamW weight decay.")] = None,
     min_lr: Annotated[float | None, _opt("min_lr", "Final lr of the cosine decay.")] = None,
+    warmup_steps: Annotated[
+        int | None, _opt("warmup_steps", "Linear lr warm-up over the first steps.")
+    ] = None,
     grad_clip: Annotated[
         float | None, _opt("grad_clip", "Global gradient-norm clip (0: off).")
     ] = None,
@@ -121,7 +133,9 @@ def train(
         bool | None, _opt("allow_partial", ALLOW_PARTIAL_HELP, "--allow-partial")
     ] = None,
 ) -> None:
-    """Train SparScene (AdamW 3e-4, wd 1e-4, cosine to 1e-6; checkpoint every epoch)."""
+    """Train SparScene (AdamW 3e-4, wd 1e-4, cosine to 1e-6; checkpoint every epoch).
+
+    Ends at --epochs, --max-steps or --time-budget-s, whichever comes first."""
     from womd_io.errors import UserError
 
     from sparmodel.config import TrainConfig
@@ -161,8 +175,9 @@ def train(
 
 #: train options that map one to one onto TrainConfig fields
 _TRAIN_FLAGS = (
-    "cache", "out", "val_cache", "preset", "variant", "mode_scores", "epochs", "batch_scenes",
-    "max_nodes", "lr", "weight_decay", "min_lr", "grad_clip", "seed", "workers", "device", "amp",
+    "cache", "out", "val_cache", "preset", "variant", "mode_scores", "epochs", "max_steps",
+    "time_budget_s", "batch_scenes", "max_nodes", "lr", "weight_decay", "min_lr",
+    "warmup_steps", "grad_clip", "seed", "workers", "device", "amp",
     "stop_after", "max_steps_per_epoch", "progress", "logger", "pictures", "keep", "keep_best",
     "checkpoint_minutes", "verify", "allow_partial",
 )  # fmt: skip

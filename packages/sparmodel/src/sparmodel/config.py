@@ -167,7 +167,13 @@ class TrainConfig:
     damaged cache with a warning (``scenegraph.cache.open_cache``).
     These defaults are the command line's (``sparmodel train --help`` shows them).
     With ``max_nodes`` the batch count of an epoch depends on its shuffle; every epoch runs the
-    first epoch's count of steps (the cosine schedule's length), skipping a surplus batch."""
+    first epoch's count of steps (the cosine schedule's length), skipping a surplus batch.
+
+    Ends (:class:`sparmodel.train.Schedule`): ``epochs`` (0: no epoch end), ``max_steps``
+    optimiser steps in all, ``time_budget_s`` seconds of training work (validation and
+    checkpoints not counted), whichever comes first; the cosine reaches ``min_lr`` there, after
+    a linear warm-up over ``warmup_steps`` steps. :meth:`cpu_budget` is the recipe of
+    ``sparmodel demo`` and of the synthetic studies in ``tools/``."""
 
     cache: str
     out: str
@@ -177,11 +183,14 @@ class TrainConfig:
     mode_scores: bool | None = None
     model_overrides: dict[str, Any] = field(default_factory=dict)
     epochs: int = 64
+    max_steps: int | None = None
+    time_budget_s: float | None = None
     batch_scenes: int = 64
     max_nodes: int | None = None
     lr: float = 3e-4
     weight_decay: float = 1e-4
     min_lr: float = 1e-6
+    warmup_steps: int = 0
     grad_clip: float = 5.0
     score_weight: float = 1.0
     seed: int = 0
@@ -219,14 +228,38 @@ class TrainConfig:
             )
         if self.pictures < 0 or self.workers < 0:
             raise ValueError("TrainConfig.pictures and workers must be >= 0")
-        if self.epochs <= 0:
-            raise ValueError(f"TrainConfig.epochs must be positive, got {self.epochs}")
+        if self.epochs < 0:
+            raise ValueError(
+                f"TrainConfig.epochs must be >= 0 (0: no epoch end), got {self.epochs}"
+            )
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"TrainConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"TrainConfig.time_budget_s must be > 0, got {self.time_budget_s}")
+        if not self.epochs and self.max_steps is None and self.time_budget_s is None:
+            raise ValueError("TrainConfig needs an end: epochs > 0, max_steps or time_budget_s")
+        if self.warmup_steps < 0:
+            raise ValueError(f"TrainConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.batch_scenes <= 0:
             raise ValueError(f"TrainConfig.batch_scenes must be positive, got {self.batch_scenes}")
         if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
             raise ValueError(
                 f"TrainConfig: need 0 <= min_lr <= lr, lr > 0 ({self.min_lr}, {self.lr})"
             )
+
+    @classmethod
+    def cpu_budget(cls, cache: str, out: str, **overrides: Any) -> TrainConfig:
+        """The CPU recipe of ``sparmodel demo`` and of the synthetic studies: the
+        ``cpu-small`` model, 8 scenes per step, AdamW lr 1e-3 with a 20-step warm-up and a
+        cosine to 1e-5, no epoch end (give ``time_budget_s`` or ``max_steps``), in-process
+        data loading, no AMP, no TensorBoard pictures, no progress bar; ``overrides``
+        replace any field."""
+        recipe: dict[str, Any] = dict(
+            preset="cpu-small", epochs=0, batch_scenes=8, lr=1e-3, min_lr=1e-5,
+            warmup_steps=20, workers=0, device="cpu", amp=False, progress=False,
+            logger="none", pictures=0,
+        )  # fmt: skip
+        return cls(cache=cache, out=out, **{**recipe, **overrides})
 
     def model_config(self) -> ModelConfig:
         overrides = dict(self.model_overrides)

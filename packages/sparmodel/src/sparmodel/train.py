@@ -13,17 +13,30 @@ rank; the loss is the mean over the supervised agents of the global batch (see
 Exact resume: a checkpoint is written after every epoch with model, optimizer, scheduler, RNG
 states and sampler position; the sampler's shuffle depends only on ``(seed, epoch)``, so on CPU
 two epochs straight equal one epoch + ``--resume`` + one epoch bit for bit.
+
+Ends: ``epochs`` (0: none), ``max_steps`` optimiser steps in all, ``time_budget_s`` seconds of
+training work (fetching batches and optimiser steps; validation and checkpoints are not counted),
+whichever comes first; the cosine follows the fraction of the nearest end (:class:`Schedule`).
+A run that stops inside an epoch writes that part-epoch's record (``"partial": true``) and a
+``last.pt`` that resumes at the next batch. This is the only training loop: ``sparmodel demo``
+(:mod:`sparmodel.demo`) and the studies in ``tools/`` run it with a time or step budget on
+in-memory graphs (``SceneDataset(graphs)``).
+
+Parts: :func:`_setup` (folder checks, model, data, optimizer, resume, DDP), :func:`_run_epoch`
+(one epoch of steps), :func:`_validate`, :func:`_finish_epoch` (record, checkpoint, keep policy)
+and :func:`train`, which strings them together.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import os
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -64,12 +77,77 @@ class StepStats:
     grad_norm: float
 
 
+@dataclass(frozen=True)
+class StepRecord:
+    """What :func:`train` reports after every optimiser step (its ``on_step`` callback).
+
+    ``step``: optimiser steps done (1-based, the TensorBoard step); ``epoch``: 0-based epoch of
+    the step; ``epochs_done``: fractional epochs done; ``loss``: mean best-of-M loss over the
+    supervised agents of the global batch; ``lr``: the lr the step used; ``scenes``: scenes of
+    the global batch; ``elapsed_s``: the training clock; ``progress``: fraction of the schedule
+    done (0..1, see :class:`Schedule`)."""
+
+    step: int
+    epoch: int
+    epochs_done: float
+    loss: float
+    lr: float
+    grad_norm: float
+    scenes: int
+    elapsed_s: float
+    progress: float
+
+
 @dataclass
 class TrainResult:
+    """``stopped``: what ended the run (``epochs``, ``stop_after``, ``max_steps`` or
+    ``time_budget``); ``train_time_s``: the training clock at the end (resumes add up)."""
+
     model: nn.Module
     config: ModelConfig
     metrics: list[dict[str, Any]]
     last_checkpoint: Path | None
+    stopped: str = "epochs"
+    train_time_s: float = 0.0
+    global_step: int = 0
+
+
+@dataclass
+class TrainHistory:
+    """A per-step record of a run for curves and summaries, filled by passing
+    :meth:`on_step` as :func:`train`'s ``on_step`` and :meth:`add_validation` with its epoch
+    records (``TrainResult.metrics``).
+
+    Per optimiser step: ``step``, ``loss``, ``lr``, ``elapsed_s`` (training clock); per
+    validation: ``val_step``, ``val_loss``, ``val_min_fde`` (best of M at the last step, m)."""
+
+    step: list[int] = field(default_factory=list)
+    loss: list[float] = field(default_factory=list)
+    lr: list[float] = field(default_factory=list)
+    elapsed_s: list[float] = field(default_factory=list)
+    val_step: list[int] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    val_min_fde: list[float] = field(default_factory=list)
+    scenes_seen: int = 0
+    epochs: float = 0.0
+
+    def on_step(self, rec: StepRecord) -> None:
+        self.step.append(rec.step)
+        self.loss.append(rec.loss)
+        self.lr.append(rec.lr)
+        self.elapsed_s.append(rec.elapsed_s)
+        self.scenes_seen += rec.scenes
+        self.epochs = rec.epochs_done
+
+    def add_validation(self, records: Iterable[dict[str, Any]]) -> None:
+        for r in records:
+            if "val_minFDE" in r:
+                self.val_step.append(int(r["global_step"]))
+                self.val_loss.append(float(r["val_loss"]))
+                self.val_min_fde.append(float(r["val_minFDE"]))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 # -- pieces shared by the loop, the DDP test and the benchmark -------------------------------
@@ -77,9 +155,55 @@ class TrainResult:
 
 def cosine_factor(step: int, total_steps: int, lr: float, min_lr: float) -> float:
     """Multiplier of the base lr: cosine from 1 down to ``min_lr / lr`` at ``total_steps``."""
-    progress = min(step / max(total_steps, 1), 1.0)
+    return _cosine(min(step / max(total_steps, 1), 1.0), lr, min_lr)
+
+
+def _cosine(progress: float, lr: float, min_lr: float) -> float:
     floor = min_lr / lr
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """When a run ends and the lr multiplier of every step.
+
+    ``planned_steps``: the step end (``epochs`` x steps per epoch, capped by ``max_steps``;
+    ``None``: none); ``time_budget_s``: the time end (``None``: none). ``progress`` is the
+    larger of the two fractions done, so the cosine from 1 to ``min_lr / lr`` reaches its floor
+    at whichever end comes first; the first ``warmup_steps`` steps scale it by
+    ``(step + 1) / warmup_steps``."""
+
+    lr: float
+    min_lr: float
+    planned_steps: int | None = None
+    time_budget_s: float | None = None
+    warmup_steps: int = 0
+
+    def __post_init__(self) -> None:
+        if self.planned_steps is None and self.time_budget_s is None:
+            raise ValueError("Schedule needs an end: planned_steps or time_budget_s")
+
+    def progress(self, step: int, elapsed_s: float) -> float:
+        done = 0.0
+        if self.planned_steps is not None:
+            done = step / max(self.planned_steps, 1)
+        if self.time_budget_s is not None:
+            done = max(done, elapsed_s / self.time_budget_s)
+        return min(done, 1.0)
+
+    def finished(self, step: int, elapsed_s: float) -> bool:
+        if self.planned_steps is not None and step >= self.planned_steps:
+            return True
+        return self.time_budget_s is not None and elapsed_s >= self.time_budget_s
+
+    def factor(self, step: int, elapsed_s: float) -> float:
+        f = _cosine(self.progress(step, elapsed_s), self.lr, self.min_lr)
+        if self.warmup_steps and step < self.warmup_steps:
+            f *= (step + 1) / self.warmup_steps
+        return f
+
+    def lr_at(self, step: int, elapsed_s: float) -> float:
+        return self.lr * self.factor(step, elapsed_s)
 
 
 def make_optimizer(
@@ -89,10 +213,12 @@ def make_optimizer(
 
 
 def make_scheduler(
-    optimizer: torch.optim.Optimizer, total_steps: int, lr: float, min_lr: float
+    optimizer: torch.optim.Optimizer, schedule: Schedule, clock: Callable[[], float]
 ) -> torch.optim.lr_scheduler.LambdaLR:
+    """``schedule`` as a LambdaLR; ``clock()`` gives the training clock (seconds) at each step."""
+
     def factor(step: int) -> float:
-        return cosine_factor(step, total_steps, lr, min_lr)
+        return schedule.factor(step, clock())
 
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
@@ -232,11 +358,11 @@ def _setup_distributed(device_pref: str) -> tuple[int, int, torch.device, bool]:
 
 
 def _write_metrics(path: Path, record: dict[str, Any]) -> None:
-    """Append one JSON line atomically (rewrite to a temporary file, then ``os.replace``)."""
+    """Append one JSON line atomically (the whole file rewritten, then renamed into place)."""
+    from womd_io.atomic import atomic_write_text
+
     old = path.read_text() if path.exists() else ""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(old + json.dumps(record, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, old + json.dumps(record, sort_keys=True) + "\n")
 
 
 class _Progress:
@@ -316,15 +442,88 @@ def _log_pictures(
         logger.image(f"predictions/{i}_{sid}", rgb, step)
 
 
-def train(
-    cfg: TrainConfig,
-    train_set: SceneDataset | None = None,
-    val_set: SceneDataset | None = None,
-) -> TrainResult:
-    """Run (or resume) training; returns the model, its config, per-epoch metrics and the last
-    checkpoint path. Raises :class:`NonFiniteLossError` on a NaN/inf loss (the last good
-    checkpoint stays in ``cfg.out``). ``train_set`` / ``val_set`` replace the datasets opened
-    from ``cfg.cache`` / ``cfg.val_cache`` (in-memory graphs in tests and benchmarks)."""
+@dataclass
+class _Run:
+    """Everything :func:`_setup` builds for one invocation of :func:`train`, plus the counters
+    the epochs advance (``global_step``, ``train_time_s``, the last checkpoint written)."""
+
+    cfg: TrainConfig
+    rank: int
+    world: int
+    device: torch.device
+    created_group: bool
+    out: Path
+    model_cfg: ModelConfig
+    model: nn.Module
+    ddp_model: nn.Module
+    train_set: SceneDataset
+    val_set: SceneDataset | None
+    val_loader: Any
+    sampler: SceneBatchSampler
+    steps_per_epoch: int
+    schedule: Schedule
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    amp_dtype: torch.dtype | None
+    scaler: torch.amp.GradScaler | None
+    logger: RunLogger
+    keeper: Any
+    resumed: bool
+    start_epoch: int = 0
+    global_step: int = 0
+    train_time_s: float = 0.0
+    saved_path: Path | None = None
+    last_save: float = field(default_factory=time.monotonic)
+
+    @property
+    def last_path(self) -> Path:
+        return self.out / LAST_CHECKPOINT
+
+    def epoch_name(self, epoch: int) -> str:
+        return f"{epoch + 1}/{self.cfg.epochs}" if self.cfg.epochs else f"{epoch + 1}"
+
+    def finished(self) -> bool:
+        return self.schedule.finished(self.global_step, self.train_time_s)
+
+    def save(self, path: Path, epoch: int, sampler_state: dict[str, int],
+             record: dict[str, Any]) -> Path:  # fmt: skip
+        return save_checkpoint(
+            path, self.model, self.model_cfg, self.optimizer, self.scheduler, epoch,
+            self.global_step, sampler_state, dataclasses.asdict(self.cfg), record,
+            graph_config=self.train_set.graph_config,
+        )  # fmt: skip
+
+
+def _amp(cfg: TrainConfig, device: torch.device) -> tuple[torch.dtype | None, Any]:
+    """(autocast dtype, GradScaler): bf16 on CUDA, fp16 + scaler where bf16 is unsupported."""
+    if not (cfg.amp and device.type == "cuda"):
+        return None, None
+    if torch.cuda.is_bf16_supported():
+        return torch.bfloat16, None
+    return torch.float16, torch.amp.GradScaler("cuda")
+
+
+def _val_loader(
+    cfg: TrainConfig, train_set: SceneDataset, val_set: SceneDataset | None, world: int,
+    rank: int, device: torch.device,
+) -> Any:  # fmt: skip
+    if val_set is None:
+        return None
+    gt, gv = train_set.graph_config, val_set.graph_config
+    if gt is not None and gv is not None and gt != gv:
+        raise ValueError(
+            f"training cache {cfg.cache} and validation cache {cfg.val_cache} were built "
+            f"with different graph configs: {gt} vs {gv}"
+        )
+    sampler = SceneBatchSampler(
+        len(val_set), cfg.batch_scenes, shuffle=False, num_replicas=world, even=False, rank=rank
+    )
+    return make_loader(val_set, sampler, cfg.workers, device.type == "cuda")
+
+
+def _setup(cfg: TrainConfig, train_set: SceneDataset | None, val_set: SceneDataset | None) -> _Run:
+    """Check the run folder, build model, data, optimizer and schedule, restore a checkpoint
+    (``--resume``) and wrap the model in DDP when there are several ranks."""
     from sparmodel.checkpoint import CheckpointKeeper
     from sparmodel.run_config import write_run_config
     from sparmodel.tracking import NullLogger, open_logger
@@ -334,14 +533,13 @@ def train(
     _check_run_folder(cfg, out, val_set is not None or cfg.val_cache is not None)
     model_cfg = cfg.model_config()
     ckpt: dict[str, Any] | None = None
-    last_path = out / LAST_CHECKPOINT
     if cfg.resume:
-        ckpt = load_checkpoint(last_path, map_location="cpu")
+        ckpt = load_checkpoint(out / LAST_CHECKPOINT, map_location="cpu")
         saved = ModelConfig.from_json(ckpt["config"])
         if saved != model_cfg:
             raise ValueError(
-                f"--resume: model config in {last_path} differs from the requested one: "
-                f"{saved} vs {model_cfg}"
+                f"--resume: model config in {out / LAST_CHECKPOINT} differs from the requested "
+                f"one: {saved} vs {model_cfg}"
             )
     logger: RunLogger = NullLogger()
     keeper: CheckpointKeeper | None = None
@@ -360,159 +558,241 @@ def train(
         train_set = SceneDataset(cfg.cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
     sizes = train_set.node_counts() if cfg.max_nodes is not None else len(train_set)
     sampler = SceneBatchSampler(
-        sizes,
-        cfg.batch_scenes,
-        cfg.max_nodes,
-        shuffle=True,
-        seed=cfg.seed,
-        num_replicas=world,
-        rank=rank,
-    )
+        sizes, cfg.batch_scenes, cfg.max_nodes, shuffle=True, seed=cfg.seed,
+        num_replicas=world, rank=rank,
+    )  # fmt: skip
     steps_per_epoch = len(sampler.rank_batches())
     if cfg.max_steps_per_epoch is not None:
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
     if steps_per_epoch == 0:
         raise ValueError(f"training cache {cfg.cache} gives no batches")
-    total_steps = steps_per_epoch * cfg.epochs
+    planned = steps_per_epoch * cfg.epochs if cfg.epochs else None
+    if cfg.max_steps is not None:
+        planned = min(planned, cfg.max_steps) if planned is not None else cfg.max_steps
+    schedule = Schedule(cfg.lr, cfg.min_lr, planned, cfg.time_budget_s, cfg.warmup_steps)
     optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
-    scheduler = make_scheduler(optimizer, total_steps, cfg.lr, cfg.min_lr)
-    use_amp = cfg.amp and device.type == "cuda"
-    amp_dtype: torch.dtype | None = None
-    scaler: torch.amp.GradScaler | None = None
-    if use_amp:
-        if torch.cuda.is_bf16_supported():
-            amp_dtype = torch.bfloat16
-        else:
-            amp_dtype = torch.float16
-            scaler = torch.amp.GradScaler("cuda")
-
-    start_epoch, global_step = 0, 0
+    clock: list[_Run] = []  # the run, once built: the scheduler reads its training clock
+    scheduler = make_scheduler(optimizer, schedule, lambda: clock[0].train_time_s if clock else 0.0)
+    amp_dtype, scaler = _amp(cfg, device)
+    if val_set is None and cfg.val_cache is not None:
+        val_set = SceneDataset(cfg.val_cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
+    val_loader = _val_loader(cfg, train_set, val_set, world, rank, device)
+    run = _Run(
+        cfg, rank, world, device, created_group, out, model_cfg, model, model, train_set,
+        val_set, val_loader, sampler, steps_per_epoch, schedule, optimizer, scheduler,
+        amp_dtype, scaler, logger, keeper, resumed=ckpt is not None,
+    )  # fmt: skip
+    clock.append(run)
     if ckpt is not None:
-        unwrap(model).load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        sampler.load_state_dict(ckpt["sampler"])
-        start_epoch, global_step = int(ckpt["epoch"]), int(ckpt["global_step"])
-        if ckpt.get("rng") is not None:
-            set_rng_state(ckpt["rng"])
-    ddp_model: nn.Module = model
+        _restore(run, ckpt)
     if world > 1:
-        ddp_model = nn.parallel.DistributedDataParallel(
+        run.ddp_model = nn.parallel.DistributedDataParallel(
             model,
             device_ids=[device.index] if device.type == "cuda" else None,
             find_unused_parameters=False,
         )
+    return run
 
-    val_loader = None
-    if val_set is None and cfg.val_cache is not None:
-        val_set = SceneDataset(cfg.val_cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
-    if val_set is not None:
-        gt, gv = train_set.graph_config, val_set.graph_config
-        if gt is not None and gv is not None and gt != gv:
-            raise ValueError(
-                f"training cache {cfg.cache} and validation cache {cfg.val_cache} were built "
-                f"with different graph configs: {gt} vs {gv}"
-            )
-        val_sampler = SceneBatchSampler(
-            len(val_set),
-            cfg.batch_scenes,
-            shuffle=False,
-            num_replicas=world,
-            even=False,
-            rank=rank,
-        )
-        val_loader = make_loader(val_set, val_sampler, cfg.workers, device.type == "cuda")
 
-    def save(path: Path, epoch: int, sampler_state: dict[str, int], record: dict[str, Any]) -> Path:
-        return save_checkpoint(
-            path, model, model_cfg, optimizer, scheduler, epoch, global_step, sampler_state,
-            dataclasses.asdict(cfg), record, graph_config=train_set.graph_config,
-        )  # fmt: skip
+def _restore(run: _Run, ckpt: dict[str, Any]) -> None:
+    """Weights, optimizer, scheduler, sampler position, counters and RNG states of ``ckpt``."""
+    unwrap(run.model).load_state_dict(ckpt["model"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    run.scheduler.load_state_dict(ckpt["scheduler"])
+    run.sampler.load_state_dict(ckpt["sampler"])
+    run.start_epoch, run.global_step = int(ckpt["epoch"]), int(ckpt["global_step"])
+    record = json.loads(ckpt["metrics"]) if ckpt.get("metrics") else {}
+    run.train_time_s = float(record.get("train_time_s", 0.0))
+    run.saved_path = run.last_path
+    if ckpt.get("rng") is not None:
+        set_rng_state(ckpt["rng"])
 
-    progress = _Progress(cfg.progress and rank == 0)
-    metrics: list[dict[str, Any]] = []
-    saved_path: Path | None = last_path if ckpt is not None else None
-    end_epoch = cfg.epochs if cfg.stop_after is None else min(cfg.epochs, cfg.stop_after)
+
+@dataclass
+class _EpochTotals:
+    steps: int = 0
+    scenes: int = 0
+    loss_sum: float = 0.0
+    agents: int = 0
+    stopped: bool = False  # the schedule ended inside this epoch
+
+
+def _run_epoch(
+    run: _Run, epoch: int, start_batch: int, progress: _Progress,
+    on_step: Callable[[StepRecord], None] | None,
+) -> _EpochTotals:  # fmt: skip
+    """Optimiser steps over the epoch's batches from ``start_batch`` on, until the epoch or the
+    schedule ends; the training clock counts batch fetching and steps."""
+    cfg, sampler = run.cfg, run.sampler
+    sampler.set_epoch(epoch, start_batch)
+    loader = iter(make_loader(run.train_set, sampler, cfg.workers, run.device.type == "cuda"))
+    task = progress.task(f"epoch {run.epoch_name(epoch)}", run.steps_per_epoch)
+    totals = _EpochTotals()
+    t0 = tick = time.perf_counter()
     save_every = cfg.checkpoint_minutes * 60.0 if cfg.checkpoint_minutes else None
-    last_save = time.monotonic()
+    for step in range(start_batch, run.steps_per_epoch):
+        if run.finished():
+            totals.stopped = True
+            break
+        batch = next(loader, None)
+        if batch is None:
+            break
+        t_step = time.perf_counter()
+        batch = batch.to(run.device, non_blocking=True)
+        lr_now = float(run.optimizer.param_groups[0]["lr"])
+        stats = train_step(
+            run.ddp_model, batch, run.optimizer, cfg.grad_clip or None, run.amp_dtype,
+            run.scaler, cfg.score_weight,
+            where=f"at epoch {run.epoch_name(epoch)} step {step} (rank {run.rank}; last good "
+            f"checkpoint: {run.saved_path if run.saved_path else 'none'})",
+        )  # fmt: skip
+        now = time.perf_counter()
+        run.train_time_s += now - tick
+        tick = now
+        run.scheduler.step()
+        run.global_step += 1
+        scenes = batch.num_scenes * run.world
+        totals.steps += 1
+        totals.scenes += scenes
+        totals.loss_sum += stats.loss * stats.num_supervised
+        totals.agents += stats.num_supervised
+        progress.update(task, loss=stats.loss, rate=totals.scenes / max(now - t0, 1e-9))
+        g = run.global_step
+        run.logger.scalar("train/loss", stats.loss, g)
+        run.logger.scalar("train/lr", lr_now, g)
+        run.logger.scalar("train/grad_norm", stats.grad_norm, g)
+        run.logger.scalar("train/scenes_per_s", scenes / max(now - t_step, 1e-9), g)
+        if on_step is not None:
+            on_step(StepRecord(
+                step=g, epoch=epoch, epochs_done=epoch + (step + 1) / run.steps_per_epoch,
+                loss=stats.loss, lr=lr_now, grad_norm=stats.grad_norm, scenes=scenes,
+                elapsed_s=run.train_time_s,
+                progress=run.schedule.progress(g, run.train_time_s),
+            ))  # fmt: skip
+        if (
+            save_every is not None
+            and run.rank == 0
+            and step + 1 < run.steps_per_epoch
+            and time.monotonic() - run.last_save >= save_every
+        ):
+            _save_partial(run, epoch, step + 1, {"partial": True})
+        tick = time.perf_counter()  # checkpoints and callbacks are not training time
+    return totals
+
+
+def _save_partial(run: _Run, epoch: int, next_batch: int, extra: dict[str, Any]) -> None:
+    """``last.pt`` inside epoch ``epoch`` (0-based: epochs completed), resuming at batch
+    ``next_batch``."""
+    state = dict(run.sampler.state_dict(), start_batch=next_batch)
+    record = {"epoch": epoch, "global_step": run.global_step, "train_time_s": run.train_time_s,
+              **extra}  # fmt: skip
+    run.saved_path = run.save(run.last_path, epoch, state, record)
+    run.last_save = time.monotonic()
+
+
+def _validate(run: _Run) -> dict[str, float]:
+    """Validation metrics of the current weights (empty without a validation set)."""
+    if run.val_loader is None:
+        return {}
+    return evaluate_loss(run.ddp_model, run.val_loader, run.device, run.amp_dtype)
+
+
+def _epoch_record(run: _Run, epoch: int, totals: _EpochTotals, elapsed: float) -> dict[str, Any]:
+    record: dict[str, Any] = {
+        "epoch": epoch + 1,
+        "global_step": run.global_step,
+        "train_loss": totals.loss_sum / max(totals.agents, 1),
+        "lr": run.optimizer.param_groups[0]["lr"],
+        "scenes_per_s": totals.scenes / max(elapsed, 1e-9),
+        "epoch_time_s": elapsed,
+        "train_time_s": run.train_time_s,
+    }
+    if totals.stopped:
+        record["partial"] = True
+    return record
+
+
+def _finish_epoch(run: _Run, epoch: int, record: dict[str, Any], next_batch: int | None) -> None:
+    """Rank 0: append the record to ``metrics.jsonl``, log it, and checkpoint. A whole epoch
+    (``next_batch`` None) gets ``checkpoint_epochNNN.pt``, copied to ``last.pt``, and the keep
+    policy; a part-epoch only ``last.pt``, resuming at ``next_batch``."""
+    from sparmodel.tracking import NullLogger
+
+    if run.rank != 0:
+        return
+    _write_metrics(run.out / METRICS_FILE, record)
+    _log_epoch(run.logger, record, run.global_step)
+    if run.cfg.pictures and not isinstance(run.logger, NullLogger):
+        _log_pictures(run.logger, run.model, run.val_set or run.train_set, run.cfg.pictures,
+                      run.global_step)  # fmt: skip
+    if next_batch is not None:
+        _save_partial(run, epoch, next_batch, record)
+        return
+    path = run.save(run.out / f"checkpoint_epoch{epoch + 1:03d}.pt", epoch + 1,
+                    run.sampler.state_dict(), record)  # fmt: skip
+    copy_checkpoint(path, run.last_path)
+    run.saved_path = run.last_path
+    run.last_save = time.monotonic()
+    run.keeper.after_epoch(path, record)
+
+
+def train(
+    cfg: TrainConfig,
+    train_set: SceneDataset | None = None,
+    val_set: SceneDataset | None = None,
+    on_step: Callable[[StepRecord], None] | None = None,
+) -> TrainResult:
+    """Run (or resume) training; returns the model, its config, the epoch records of this
+    invocation and the last checkpoint path. Raises :class:`NonFiniteLossError` on a NaN/inf
+    loss (the last good checkpoint stays in ``cfg.out``). ``train_set`` / ``val_set`` replace
+    the datasets opened from ``cfg.cache`` / ``cfg.val_cache`` (in-memory graphs: the demo, the
+    studies, tests). ``on_step`` is called after every optimiser step with a
+    :class:`StepRecord` (on every rank)."""
+    run = _setup(cfg, train_set, val_set)
+    progress = _Progress(cfg.progress and run.rank == 0)
+    metrics: list[dict[str, Any]] = []
+    stopped = "epochs"
+    epochs = range(run.start_epoch, cfg.epochs) if cfg.epochs else itertools.count(run.start_epoch)
     try:
-        for epoch in range(start_epoch, end_epoch):
-            start_batch = sampler.start_batch if epoch == start_epoch and ckpt else 0
-            sampler.set_epoch(epoch, start_batch)
-            loader = make_loader(train_set, sampler, cfg.workers, device.type == "cuda")
-            task = progress.task(f"epoch {epoch + 1}/{cfg.epochs}", steps_per_epoch)
+        for epoch in epochs:
+            if cfg.stop_after is not None and epoch >= cfg.stop_after:
+                stopped = "stop_after"
+                break
+            if run.finished():
+                break
+            start_batch = run.sampler.start_batch if epoch == run.start_epoch and run.resumed else 0
             t0 = time.perf_counter()
-            scenes, loss_sum, agents = 0, 0.0, 0
-            for step, batch in enumerate(loader, start=start_batch):
-                if step >= steps_per_epoch:
-                    break
-                t_step = time.perf_counter()
-                batch = batch.to(device, non_blocking=True)
-                lr_now = float(optimizer.param_groups[0]["lr"])
-                stats = train_step(
-                    ddp_model,
-                    batch,
-                    optimizer,
-                    cfg.grad_clip or None,
-                    amp_dtype,
-                    scaler,
-                    cfg.score_weight,
-                    where=f"at epoch {epoch + 1}/{cfg.epochs} step {step} (rank {rank}; last good checkpoint: "
-                    f"{saved_path if saved_path else 'none'})",
-                )
-                scheduler.step()
-                global_step += 1
-                scenes += batch.num_scenes * world
-                loss_sum += stats.loss * stats.num_supervised
-                agents += stats.num_supervised
-                rate = scenes / max(time.perf_counter() - t0, 1e-9)
-                progress.update(task, loss=stats.loss, rate=rate)
-                logger.scalar("train/loss", stats.loss, global_step)
-                logger.scalar("train/lr", lr_now, global_step)
-                logger.scalar("train/grad_norm", stats.grad_norm, global_step)
-                step_rate = batch.num_scenes * world / max(time.perf_counter() - t_step, 1e-9)
-                logger.scalar("train/scenes_per_s", step_rate, global_step)
-                if (
-                    save_every is not None
-                    and rank == 0
-                    and step + 1 < steps_per_epoch
-                    and time.monotonic() - last_save >= save_every
-                ):
-                    # mid-epoch: epoch = epochs completed, the sampler resumes at the next batch
-                    state = dict(sampler.state_dict(), start_batch=step + 1)
-                    partial = {"epoch": epoch, "global_step": global_step, "partial": True}
-                    saved_path = save(last_path, epoch, state, partial)
-                    last_save = time.monotonic()
-            elapsed = time.perf_counter() - t0
-            record: dict[str, Any] = {
-                "epoch": epoch + 1,
-                "global_step": global_step,
-                "train_loss": loss_sum / max(agents, 1),
-                "lr": optimizer.param_groups[0]["lr"],
-                "scenes_per_s": scenes / max(elapsed, 1e-9),
-                "epoch_time_s": elapsed,
-            }
-            if val_loader is not None:
-                record.update(evaluate_loss(ddp_model, val_loader, device, amp_dtype))
+            totals = _run_epoch(run, epoch, start_batch, progress, on_step)
+            if totals.steps == 0:  # the schedule ended exactly at the end of the last epoch
+                break
+            record = _epoch_record(run, epoch, totals, time.perf_counter() - t0)
+            record.update(_validate(run))
             metrics.append(record)
-            sampler.set_epoch(epoch + 1, 0)
-            if rank == 0:
-                _write_metrics(out / METRICS_FILE, record)
-                _log_epoch(logger, record, global_step)
-                if cfg.pictures and not isinstance(logger, NullLogger):
-                    _log_pictures(logger, model, val_set or train_set, cfg.pictures, global_step)
-                path = save(out / f"checkpoint_epoch{epoch + 1:03d}.pt", epoch + 1,
-                            sampler.state_dict(), record)  # fmt: skip
-                copy_checkpoint(path, last_path)
-                saved_path = last_path
-                last_save = time.monotonic()
-                assert keeper is not None
-                keeper.after_epoch(path, record)
-            if world > 1:
+            next_batch = start_batch + totals.steps if totals.stopped else None
+            if next_batch is None:
+                run.sampler.set_epoch(epoch + 1, 0)
+            _finish_epoch(run, epoch, record, next_batch)
+            if run.world > 1:
                 dist.barrier()
+            if totals.stopped:
+                break
     finally:
         progress.close()
-        logger.close()
-        if created_group and dist.is_initialized():
+        run.logger.close()
+        if run.created_group and dist.is_initialized():
             dist.destroy_process_group()
-    return TrainResult(model=model, config=model_cfg, metrics=metrics, last_checkpoint=saved_path)
+    if run.finished():
+        stopped = _end_reason(run)
+    return TrainResult(
+        model=run.model, config=run.model_cfg, metrics=metrics, last_checkpoint=run.saved_path,
+        stopped=stopped, train_time_s=run.train_time_s, global_step=run.global_step,
+    )  # fmt: skip
+
+
+def _end_reason(run: _Run) -> str:
+    s = run.schedule
+    if s.time_budget_s is not None and run.train_time_s >= s.time_budget_s:
+        return "time_budget"
+    if run.cfg.max_steps is not None and run.global_step >= run.cfg.max_steps:
+        return "max_steps"
+    return "epochs"
