@@ -1,9 +1,10 @@
 """Synthetic accuracy study: constant velocity vs the SparScene variants, and the graph sweeps.
 
 On one fixed synthetic split (training scenes from ``--data-seed``, held-out scenes from another
-seed stream, see :func:`sparmodel.demo.synthesise_split`) this trains, for the same number of
-optimiser steps (= the same epochs, as the paper's ablations use the same schedule for every
-variant), with the demo's CPU loop (:func:`sparmodel.demo.train_for_budget`):
+seed stream, see :func:`womd_io.synthetic.shards.write_synthetic_split`) this trains, for the
+same number of optimiser steps (= the same epochs, as the paper's ablations use the same schedule
+for every variant), with :func:`sparmodel.train.train` and the demo's CPU recipe
+(:meth:`sparmodel.config.TrainConfig.cpu_budget`):
 
 * ``variants``: ``AL+G2``, ``AL+G12`` and ``full`` at radius 30 m / ``OFF`` over ``--seeds``;
   constant velocity is scored once (it has no seed);
@@ -176,20 +177,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import torch
+    import womd_io
     from scenegraph.collate import collate
     from scenegraph.config import GraphConfig
     from scenegraph.stats import COLUMNS, edge_counts
-    from sparmodel.config import ModelConfig
-    from sparmodel.demo import (
-        BudgetConfig,
-        convert_shards,
-        load_graphs,
-        predict_all,
-        read_parquet_scenarios,
-        synthesise_split,
-        train_for_budget,
-    )
+    from sparmodel.data import load_graphs
     from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
+    from sparmodel.predict import predict_all
+    from womd_io.synthetic import SynthConfig
+    from womd_io.synthetic.shards import write_synthetic_split
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -197,14 +193,14 @@ def main(argv: list[str] | None = None) -> int:
     pq_train, pq_held = work / "parquet" / "train", work / "parquet" / "heldout"
     if not (pq_held / "manifest.json").exists() or not (pq_train / "manifest.json").exists():
         t0 = time.perf_counter()
-        tr, he = synthesise_split(
+        tr, he = write_synthetic_split(
             work / "synthetic", args.train_scenes, args.heldout_scenes, args.data_seed,
-            args.synth_preset,
+            SynthConfig.preset(args.synth_preset),
         )  # fmt: skip
-        convert_shards(tr, pq_train)
-        convert_shards(he, pq_held)
+        womd_io.convert(tr, pq_train, progress=False).raise_for_failure()
+        womd_io.convert(he, pq_held, progress=False).raise_for_failure()
         print(f"data: {len(tr)} + {len(he)} shards in {time.perf_counter() - t0:.0f} s", flush=True)
-    scenarios = read_parquet_scenarios(pq_held)
+    scenarios = list(womd_io.read_scenarios(pq_held))
     setup = {
         "train_scenes": args.train_scenes, "heldout_scenes": len(scenarios),
         "data_seed": args.data_seed, "synth_preset": args.synth_preset, "steps": args.steps,
@@ -247,13 +243,8 @@ def main(argv: list[str] | None = None) -> int:
         if key in data["runs"] or any(key in _load(f)["runs"] for f in args.skip_from):
             continue
         g_tr, g_he = get_graphs(radius, strategy)
-        mcfg = ModelConfig.preset(args.preset, variant=variant, **overrides)
-        budget = BudgetConfig(
-            seconds=1e9, max_steps=args.steps, batch_scenes=args.batch_scenes, lr=args.lr,
-            seed=seed, val_points=0,
-        )  # fmt: skip
         t0 = time.perf_counter()
-        model, hist = train_for_budget(mcfg, g_tr, budget)
+        model, hist = _train(args, variant, overrides, seed, g_tr)
         train_s = time.perf_counter() - t0
         preds = predict_all(model, g_he, 8)
         mm = evaluate_predictions(preds, scenarios, with_map=False)
@@ -278,6 +269,28 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _train(
+    args: argparse.Namespace, variant: str, overrides: dict[str, Any], seed: int, graphs: list
+) -> tuple[Any, Any]:
+    """``sparmodel.train.train`` (the demo's CPU recipe) for ``--steps`` steps on ``graphs`` in
+    memory, in a temporary run folder; returns (model in eval mode, its TrainHistory)."""
+    import tempfile
+
+    from sparmodel.config import TrainConfig
+    from sparmodel.data import SceneDataset
+    from sparmodel.train import TrainHistory, train
+
+    hist = TrainHistory()
+    with tempfile.TemporaryDirectory(prefix="ablation_study_") as tmp:
+        cfg = TrainConfig.cpu_budget(
+            str(args.work / "graphs" / "train"), tmp, preset=args.preset, variant=variant,
+            model_overrides=overrides, max_steps=args.steps, batch_scenes=args.batch_scenes,
+            lr=args.lr, seed=seed,
+        )  # fmt: skip
+        model = train(cfg, SceneDataset(graphs), on_step=hist.on_step).model
+    return model.eval(), hist
+
+
 # --------------------------------------------------------------------------- analysis
 
 
@@ -285,13 +298,13 @@ def compare_predictions(folder: Path, heldout: Path) -> str:
     """minFDE@8s of the vehicles of every saved predictions file, split by the WOMD trajectory
     type of the ground truth and by how far constant velocity misses (a proxy for how much the
     object's future depends on the map and on other agents: braking, queues, turns)."""
+    import womd_io
     from sparmodel.baselines_cv import constant_velocity_scenario
-    from sparmodel.demo import read_parquet_scenarios
     from sparmodel.metrics import GroundTruth, TrajectoryType, object_metrics
     from sparmodel.predictions import read_predictions
     from womd_io.scenario import ObjectType
 
-    scenarios = read_parquet_scenarios(heldout)
+    scenarios = list(womd_io.read_scenarios(heldout))
     gt, targets = GroundTruth.from_scenarios(scenarios)
     cv = np.concatenate([constant_velocity_scenario(s) for s in scenarios])
     cvm = object_metrics(cv, None, gt, targets)

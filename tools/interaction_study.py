@@ -221,7 +221,7 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
 
 def oracle_and_cv(part: dict[str, Any]) -> dict[str, Any]:
     """Constant velocity per group, and each probe family's oracle (one mode)."""
-    from sparmodel.demo import constant_velocity_predictions
+    from sparmodel.baselines_cv import constant_velocity_predictions
     from sparmodel.predictions import STEPS_10HZ, Predictions
     from womd_io.synthetic import ProbeConfig, probe_oracle
 
@@ -247,24 +247,36 @@ def run_key(run: str, seed: int) -> str:
     return f"{run}|seed={seed}"
 
 
-def _model_config(run: str, preset: str) -> Any:
-    from sparmodel.config import ModelConfig
+def _train(run: str, seed: int, steps: int, batch: int, lr: float, preset: str) -> Any:
+    """``sparmodel.train.train`` (the demo's CPU recipe) for ``steps`` steps on the training
+    graphs in memory, in a temporary run folder; returns (model in eval mode, history)."""
+    import tempfile
+
+    from sparmodel.config import TrainConfig
+    from sparmodel.data import SceneDataset
+    from sparmodel.train import TrainHistory, train
 
     variant, _, param = run.partition(":")
-    return ModelConfig.preset(preset, variant=variant, trajectory_param=param or "positions")
+    hist = TrainHistory()
+    with tempfile.TemporaryDirectory(prefix="interaction_study_") as tmp:
+        cfg = TrainConfig.cpu_budget(
+            "in-memory", tmp, preset=preset, variant=variant,
+            model_overrides={"trajectory_param": param or "positions"}, max_steps=steps,
+            batch_scenes=batch, lr=lr, seed=seed,
+        )  # fmt: skip
+        model = train(cfg, SceneDataset(_DATA["train"]["graphs"]), on_step=hist.on_step).model
+    return model.eval(), hist
 
 
 def train_and_score(run: str, seed: int, steps: int, batch: int, lr: float, preset: str) -> dict:
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
-    from sparmodel.demo import BudgetConfig, predict_all, train_for_budget
+    from sparmodel.predict import predict_all
 
     torch.set_num_threads(1)
-    tr, he = _DATA["train"], _DATA["heldout"]
-    budget = BudgetConfig(seconds=1e9, max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
-                          val_points=0)  # fmt: skip
+    he = _DATA["heldout"]
     t0 = time.perf_counter()
-    model, hist = train_for_budget(_model_config(run, preset), tr["graphs"], budget)
+    model, hist = _train(run, seed, steps, batch, lr, preset)
     train_s = time.perf_counter() - t0
     preds = predict_all(model, he["graphs"], 8)
     rec: dict[str, Any] = {

@@ -1,13 +1,13 @@
-"""Fast checks of the demo's pieces: CLI wiring, configuration, WOMD sample discovery, schedule."""
+"""Fast checks of the demo's pieces: CLI wiring, configuration, WOMD sample discovery, training
+configuration."""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import pytest
 import typer
-from sparmodel.demo import BudgetConfig, DemoConfig, find_womd_sample, with_overrides
+from sparmodel.demo import DemoConfig, find_womd_sample, with_overrides
 from sparmodel.demo_cli import register
 from typer.testing import CliRunner
 
@@ -58,20 +58,17 @@ def test_demo_config_split_and_validation() -> None:
         DemoConfig(scenes=1)
 
 
-def test_budget_schedule() -> None:
-    b = BudgetConfig(seconds=60, lr=1e-3, min_lr=1e-5, warmup_steps=10)
-    assert b.lr_at(0, 0.0) == pytest.approx(1e-4)  # first warm-up step
-    assert b.lr_at(9, 0.0) == pytest.approx(1e-3)
-    assert b.lr_at(100, 0.5) == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5)
-    assert b.lr_at(100, 1.0) == pytest.approx(1e-5)
-    assert b.lr_at(100, 3.0) == pytest.approx(1e-5)  # clamped past the budget
-    values = [b.lr_at(50, f / 10) for f in range(11)]
-    assert all(x >= y for x, y in zip(values, values[1:], strict=False))
-    with pytest.raises(ValueError, match="seconds"):
-        BudgetConfig(seconds=0)
-    with pytest.raises(ValueError, match="min_lr"):
-        BudgetConfig(seconds=1, lr=1e-4, min_lr=1e-3)
-    assert math.isclose(BudgetConfig(seconds=1, warmup_steps=0).lr_at(0, 0), 1e-3)
+def test_demo_trains_with_the_cpu_budget_recipe(tmp_path: Path) -> None:
+    cfg = DemoConfig(minutes=2.5, batch_scenes=4, lr=2e-3, seed=3, variant="AL+G12")
+    t = cfg.train_config(tmp_path / "model", tmp_path / "graphs")
+    assert (t.time_budget_s, t.max_steps, t.epochs) == (150.0, None, 0)
+    assert (t.batch_scenes, t.lr, t.min_lr, t.warmup_steps, t.seed) == (4, 2e-3, 1e-5, 20, 3)
+    assert (t.device, t.workers, t.amp, t.progress) == ("cpu", 0, False, False)
+    assert t.model_config() == cfg.model_config()
+    assert (t.out, t.cache) == (str(tmp_path / "model"), str(tmp_path / "graphs"))
+    assert with_overrides(cfg, max_steps=7).train_config(tmp_path, tmp_path).max_steps == 7
+    with pytest.raises(ValueError, match="val_scenes"):
+        DemoConfig(val_scenes=-1)
 
 
 def test_find_womd_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -96,21 +93,6 @@ def test_find_womd_sample(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     g = tmp_path / "shared" / "data" / "womd" / "motion_data_one_scenario.tfrecord"
     g.write_bytes(b"")
     assert find_womd_sample(repo_root=repo) == g
-
-
-def test_shards_with_progress_equal_womd_io_shards(tmp_path: Path) -> None:
-    from sparmodel.demo import write_shards_with_progress
-    from womd_io.synthetic import SynthConfig, write_synthetic_shards
-
-    cfg = SynthConfig.preset("small")
-    ref = write_synthetic_shards(tmp_path / "ref", 3, 2, seed=5, config=cfg)
-    calls: list[int] = []
-    ours = write_shards_with_progress(tmp_path / "ours", 3, 2, 5, cfg, lambda: calls.append(1))
-    assert [p.name for p in ours] == [p.name for p in ref]
-    assert [p.read_bytes() for p in ours] == [p.read_bytes() for p in ref]
-    assert len(calls) == 3
-    with pytest.raises(ValueError, match="num_shards >= 1"):
-        write_shards_with_progress(tmp_path / "bad", 3, 0, 5, cfg)
 
 
 def test_demo_config_rejects_unknown_names() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -118,3 +119,94 @@ def test_bf16_autocast_step_runs():
     opt = make_optimizer(model)
     stats = [train_step(model, batch, opt, 5.0, torch.bfloat16) for _ in range(2)]
     assert all(np.isfinite(s.loss) and s.num_supervised > 0 for s in stats)
+
+
+# -- ends: max_steps, time budget, warm-up (the demo's and the studies' training) -------------
+
+
+def test_schedule_warmup_cosine_over_the_time_budget():
+    from sparmodel.train import Schedule
+
+    b = Schedule(lr=1e-3, min_lr=1e-5, time_budget_s=60.0, warmup_steps=10)
+    assert b.lr_at(0, 0.0) == pytest.approx(1e-4)  # first warm-up step
+    assert b.lr_at(9, 0.0) == pytest.approx(1e-3)
+    assert b.lr_at(100, 30.0) == pytest.approx(1e-5 + (1e-3 - 1e-5) * 0.5)
+    assert b.lr_at(100, 60.0) == pytest.approx(1e-5)
+    assert b.lr_at(100, 180.0) == pytest.approx(1e-5)  # clamped past the budget
+    values = [b.lr_at(50, 6.0 * f) for f in range(11)]
+    assert all(x >= y for x, y in zip(values, values[1:], strict=False))
+    assert not b.finished(10_000, 59.9) and b.finished(0, 60.0)
+    # the nearer end sets the progress: 40 of 100 steps beats 6 of 60 seconds
+    both = Schedule(lr=1e-3, min_lr=1e-5, planned_steps=100, time_budget_s=60.0)
+    assert both.progress(40, 6.0) == pytest.approx(0.4) and both.progress(10, 30.0) == 0.5
+    assert both.finished(100, 0.0) and not both.finished(99, 59.0)
+    assert math.isclose(Schedule(1e-3, 1e-5, time_budget_s=1.0).lr_at(0, 0.0), 1e-3)
+    with pytest.raises(ValueError, match="needs an end"):
+        Schedule(1e-3, 1e-5)
+    with pytest.raises(ValueError, match="time_budget_s"):
+        TrainConfig(cache="c", out="o", time_budget_s=0)
+    with pytest.raises(ValueError, match="min_lr"):
+        TrainConfig(cache="c", out="o", lr=1e-4, min_lr=1e-3)
+    with pytest.raises(ValueError, match="needs an end"):
+        TrainConfig(cache="c", out="o", epochs=0)
+
+
+def test_time_budget_stops_inside_an_epoch_with_a_resumable_checkpoint(tmp_path, small_graphs):
+    from sparmodel.train import TrainHistory
+
+    ds = SceneDataset(small_graphs)  # 4 scenes, 2 per batch: 2 steps per epoch
+    hist = TrainHistory()
+    # the budget is checked before every step: the first step always runs, then it is spent
+    res = train(_cfg(tmp_path, epochs=0, time_budget_s=1e-9), ds, ds, on_step=hist.on_step)
+    assert res.stopped == "time_budget" and res.global_step == 1 and hist.step == [1]
+    assert res.train_time_s > 0 and hist.elapsed_s == [pytest.approx(res.train_time_s)]
+    assert hist.epochs == 0.5 and hist.scenes_seen == 2
+    (rec,) = res.metrics
+    assert rec["partial"] is True and rec["global_step"] == 1 and "val_minFDE" in rec
+    hist.add_validation(res.metrics)
+    assert hist.val_step == [1] and hist.val_min_fde == [rec["val_minFDE"]]
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert ckpt["sampler"] == {"epoch": 0, "start_batch": 1, "seed": 0}
+    assert ckpt["epoch"] == 0 and ckpt["global_step"] == 1
+    assert not list(tmp_path.glob("checkpoint_epoch*.pt"))  # only whole epochs get one
+    # the clock is saved: resuming the spent budget trains nothing more
+    again = train(_cfg(tmp_path, epochs=0, time_budget_s=1e-9, resume=True), ds, ds)
+    assert again.stopped == "time_budget" and again.metrics == [] and again.global_step == 1
+
+
+def test_max_steps_stop_mid_epoch_then_resume_equals_straight(tmp_path, small_graphs):
+    """A run cut at step 3 (inside epoch 2) and resumed to step 5 equals 5 steps straight, bit
+    for bit (a flat lr, so the two invocations' schedules agree)."""
+    ds = SceneDataset(small_graphs)
+    flat = dict(epochs=0, lr=3e-3, min_lr=3e-3)
+    straight = train(_cfg(tmp_path / "a", max_steps=5, **flat), ds)
+    assert straight.stopped == "max_steps" and straight.global_step == 5
+    assert [(m["epoch"], m.get("partial", False)) for m in straight.metrics] == [
+        (1, False), (2, False), (3, True)
+    ]  # fmt: skip
+    first = train(_cfg(tmp_path / "b", max_steps=3, **flat), ds)
+    assert first.global_step == 3 and first.metrics[-1]["partial"] is True
+    resumed = train(_cfg(tmp_path / "b", max_steps=5, resume=True, **flat), ds)
+    assert resumed.global_step == 5
+    sa, sb = straight.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert resumed.metrics[-1]["train_loss"] == straight.metrics[-1]["train_loss"]
+
+
+def test_train_cli_defaults_are_the_train_config_defaults():
+    """One source of truth: every TrainConfig field is a flag (or set through --config / the
+    model flags) and --help shows the dataclass default."""
+    import typer
+    from sparmodel.cli import _TRAIN_FLAGS, app
+
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    assert set(fields) - set(_TRAIN_FLAGS) == {"model_overrides", "resume"}
+    params = {p.name: p for p in typer.main.get_command(app).commands["train"].params}
+    for name in _TRAIN_FLAGS:
+        if name in ("cache", "out"):
+            continue
+        f = fields[name]
+        shown = "none" if f.default is None else str(f.default)
+        assert params[name].show_default == shown, name
+        assert params[name].default is None, name  # unset flags leave the dataclass default
+    assert (params["preset"].show_default, params["workers"].show_default) == ("paper", "2")

@@ -446,3 +446,31 @@ def test_write_synthetic_shards(tmp_path) -> None:  # type: ignore[no-untyped-de
     assert not list((tmp_path / "a").glob("*.tmp"))
     with pytest.raises(ValueError, match="num_shards must be >= 1"):
         write_synthetic_shards(tmp_path / "d", num_scenes=1, num_shards=0, seed=0)
+
+
+def test_shards_on_scene_callback_and_split(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """``on_scene`` changes no byte; the split's held-out set comes from another seed stream."""
+    pytest.importorskip("womd_io.codec")
+    from womd_io.codec import decode_scenario
+    from womd_io.synthetic import write_synthetic_shards
+    from womd_io.synthetic.shards import HELDOUT_SEED_OFFSET, write_synthetic_split
+    from womd_io.tfrecord import iter_records
+
+    ref = write_synthetic_shards(tmp_path / "ref", 3, 2, seed=5, config=SMALL)
+    calls: list[int] = []
+    ours = write_synthetic_shards(tmp_path / "ours", 3, 2, 5, SMALL, lambda: calls.append(1))
+    assert [p.name for p in ours] == [p.name for p in ref]
+    assert [p.read_bytes() for p in ours] == [p.read_bytes() for p in ref]
+    assert len(calls) == 3
+    seen: list[int] = []
+    train, held = write_synthetic_split(
+        tmp_path / "split", 3, 2, 7, SMALL, 4, lambda: seen.append(1)
+    )
+    assert (len(train), len(held), len(seen)) == (3, 1, 5)  # shards capped by the scene count
+    assert [p.parent.name for p in (*train, *held)] == ["train"] * 3 + ["heldout"]
+    held_ids = [decode_scenario(r.payload).scenario_id for r in iter_records(held[0])]
+    assert held_ids == [
+        generate_scenario(7 + HELDOUT_SEED_OFFSET, SMALL, index=i).scenario_id for i in range(2)
+    ]
+    train_ids = {decode_scenario(r.payload).scenario_id for p in train for r in iter_records(p)}
+    assert not train_ids & set(held_ids)

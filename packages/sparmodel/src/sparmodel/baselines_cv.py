@@ -13,8 +13,12 @@ import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from scenegraph.graph import SceneGraph
     from womd_io.scenario import Scenario
+
+    from sparmodel.predictions import Predictions
 
 F64 = npt.NDArray[np.float64]
 
@@ -78,3 +82,28 @@ def constant_velocity_graph(graph: SceneGraph) -> F64:
     last = (h - 1) - np.argmax(valid[:, ::-1], axis=1)
     v = hist[np.arange(hist.shape[0]), last, 2:4].astype(np.float64)
     return constant_velocity(np.zeros_like(v), v, (h - 1) - last)
+
+
+def constant_velocity_predictions(scenarios: Sequence[Scenario]) -> Predictions:
+    """Constant velocity for every ``tracks_to_predict`` object of ``scenarios`` as global
+    :class:`sparmodel.predictions.Predictions` (one mode, score 1): what the pictures and the
+    studies draw and score beside the model."""
+    from sparmodel.predictions import STEPS_10HZ, Predictions
+
+    parts = []
+    for s in scenarios:
+        ttp = np.asarray(s.tracks_to_predict, dtype=np.int64)
+        if ttp.size == 0:
+            continue
+        parts.append(
+            Predictions(
+                scenario_id=(s.scenario_id,) * len(ttp),
+                object_id=s.tracks.object_id[ttp],
+                trajectories=constant_velocity_scenario(s),
+                scores=np.ones((len(ttp), 1), np.float32),
+                steps=STEPS_10HZ,
+            )
+        )
+    if not parts:
+        raise ValueError("no tracks_to_predict objects to predict")
+    return Predictions.concat(parts)

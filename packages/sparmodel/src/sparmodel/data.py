@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -26,6 +26,9 @@ from scenegraph.graph import SceneGraph
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from sparmodel.batch import GraphBatch
+
+if TYPE_CHECKING:
+    from scenegraph.config import GraphConfig
 
 
 class SceneDataset(Dataset[SceneGraph]):
@@ -236,6 +239,17 @@ def make_loader(
         persistent_workers=False,
         prefetch_factor=4 if workers > 0 else None,
     )
+
+
+def load_graphs(
+    parquet: str | Path, cache_root: str | Path, config: GraphConfig, workers: int = 1
+) -> list[SceneGraph]:
+    """Build (or reuse) the graph cache of the Parquet dataset ``parquet`` for ``config`` under
+    ``cache_root`` and read every scene into memory (for :class:`SceneDataset` over in-memory
+    graphs and for prediction)."""
+    from scenegraph.cache import build_cache, open_cache
+
+    return list(open_cache(build_cache(parquet, cache_root, config, workers=workers), config))
 
 
 def seed_everything(seed: int) -> None:

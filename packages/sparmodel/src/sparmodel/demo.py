@@ -7,9 +7,12 @@ Stages (each reads only the artifact of the stage before it, as in ``docs/design
    with different seeds (so no held-out scene, map or agent is seen in training);
 2. **convert**: TFRecords -> the Parquet dataset (:func:`womd_io.convert`);
 3. **graphs**: Parquet -> graph cache (:func:`scenegraph.cache.build_cache`, radius 30 m, ``OFF``);
-4. **train**: the ``cpu-small`` model for a wall-clock budget (``--minutes``) with AdamW and a
-   cosine decay over the *time* budget (the step count is not known in advance on a shared CPU),
-   reusing :func:`sparmodel.train.train_step`; a checkpoint is saved at the end;
+4. **train**: :func:`sparmodel.train.train` (the one training loop) with the
+   :meth:`~sparmodel.config.TrainConfig.cpu_budget` recipe for a time budget (``--minutes``):
+   the ``cpu-small`` model, AdamW and a cosine decay over the *time* budget (the step count is
+   not known in advance on a shared CPU), on the graphs in memory, validating on the first
+   held-out scenes after every epoch; the run folder is ``model/`` (``last.pt``,
+   ``metrics.jsonl``, ``run.toml``);
 5. **evaluate**: held-out scenes through the official-metrics code
    (:func:`sparmodel.evaluate.evaluate_predictions`) against constant velocity scored by the same
    code (:func:`sparmodel.evaluate.evaluate_constant_velocity`);
@@ -21,26 +24,25 @@ Stages (each reads only the artifact of the stage before it, as in ``docs/design
 Folder layout under ``--out``::
 
     synthetic/{train,heldout}/*.tfrecord   parquet/{train,heldout}/   graphs/{train,heldout}/
-    model/model.pt   model/history.json     report/ (see sparmodel.report)
+    model/ (a sparmodel train run folder, replaced by a rerun; history.json: per-step curve)
+    report/ (see sparmodel.report)
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 from womd_io.atomic import atomic_write_text
 
 from sparmodel import report as rep
 from sparmodel.demo_config import (  # noqa: F401 - re-exported, the demo API
     DEFAULT_MODEL_OVERRIDES,
-    BudgetConfig,
     DemoConfig,
     auto_threads,
 )
@@ -49,13 +51,11 @@ if TYPE_CHECKING:
     import torch
     from rich.console import Console
     from rich.progress import Progress, TaskID
-    from scenegraph.config import GraphConfig
     from scenegraph.graph import SceneGraph
-    from womd_io.scenario import Scenario
 
-    from sparmodel.config import ModelConfig
+    from sparmodel.config import ModelConfig, TrainConfig
     from sparmodel.metrics import MotionMetrics
-    from sparmodel.predictions import Predictions
+    from sparmodel.train import TrainHistory, TrainResult
 
 WOMD_SAMPLE_NAME = "motion_data_one_scenario.tfrecord"
 
@@ -99,123 +99,6 @@ def _repo_root() -> Path | None:
         if (parent / "packages").is_dir() and (parent / "pyproject.toml").is_file():
             return parent
     return None
-
-
-# --------------------------------------------------------------------------- training
-
-
-@dataclass
-class TrainHistory:
-    """Per optimiser step: ``step``, ``loss`` (mean best-of-6 smooth L1 over supervised agents),
-    ``lr``, ``elapsed_s`` (training clock); per validation point: ``val_step``, ``val_loss``,
-    ``val_min_fde`` (best of 6 at the last step, all supervised held-out agents, m)."""
-
-    step: list[int] = field(default_factory=list)
-    loss: list[float] = field(default_factory=list)
-    lr: list[float] = field(default_factory=list)
-    elapsed_s: list[float] = field(default_factory=list)
-    val_step: list[int] = field(default_factory=list)
-    val_loss: list[float] = field(default_factory=list)
-    val_min_fde: list[float] = field(default_factory=list)
-    scenes_seen: int = 0
-    epochs: float = 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-def _batches(n: int, batch: int, seed: int) -> Iterator[list[int]]:
-    """Endless shuffled batches of scene indices, one permutation per epoch."""
-    epoch = 0
-    while True:
-        order = np.random.default_rng([seed, epoch]).permutation(n)
-        for i in range(0, n, batch):
-            yield order[i : i + batch].tolist()
-        epoch += 1
-
-
-def _collated(graphs: Sequence[SceneGraph], idx: list[int]) -> Any:
-    from sparmodel.data import collate_scenes
-
-    return collate_scenes([graphs[i] for i in idx])
-
-
-def train_for_budget(
-    model_config: ModelConfig,
-    train_graphs: Sequence[SceneGraph],
-    budget: BudgetConfig,
-    val_graphs: Sequence[SceneGraph] | None = None,
-    on_step: Callable[[int, float, float, float], None] | None = None,
-    device: str | torch.device = "cpu",
-) -> tuple[torch.nn.Module, TrainHistory]:
-    """Train a fresh :class:`sparmodel.model.SparSceneModel` for ``budget.seconds``.
-
-    ``on_step(step, loss, lr, fraction_of_budget)`` is called after every step (progress).
-    Returns the model (eval mode) and its :class:`TrainHistory`.
-    """
-    import torch
-
-    from sparmodel.data import seed_everything
-    from sparmodel.model import SparSceneModel
-    from sparmodel.train import evaluate_loss, make_optimizer, train_step
-
-    if len(train_graphs) == 0:
-        raise ValueError("no training scenes")
-    if budget.threads is not None:
-        torch.set_num_threads(budget.threads)
-    seed_everything(budget.seed)
-    model = SparSceneModel(model_config).to(device)
-    opt = make_optimizer(model, budget.lr, budget.weight_decay)
-    hist = TrainHistory()
-    val_batches: list[Any] = []
-    if val_graphs is not None and budget.val_points and budget.val_scenes:
-        k = min(len(val_graphs), budget.val_scenes)
-        val_batches = [
-            _collated(val_graphs, list(range(i, min(k, i + budget.batch_scenes))))
-            for i in range(0, k, budget.batch_scenes)
-        ]
-    marks = [(j + 1) / budget.val_points for j in range(budget.val_points)] if val_batches else []
-
-    def validate(step: int) -> None:
-        r = evaluate_loss(model, val_batches, torch.device(device))
-        hist.val_step.append(step)
-        hist.val_loss.append(float(r["val_loss"]))
-        hist.val_min_fde.append(float(r["val_minFDE"]))
-
-    elapsed = 0.0
-    step = 0
-    source = _batches(len(train_graphs), budget.batch_scenes, budget.seed)
-    while elapsed < budget.seconds and (budget.max_steps is None or step < budget.max_steps):
-        t0 = time.perf_counter()
-        idx = next(source)
-        batch = _collated(train_graphs, idx).to(device)
-        fraction = elapsed / budget.seconds
-        if budget.max_steps is not None:
-            fraction = max(fraction, step / budget.max_steps)
-        lr = budget.lr_at(step, fraction)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        stats = train_step(model, batch, opt, budget.grad_clip, where=f"at step {step}")
-        elapsed += time.perf_counter() - t0
-        step += 1
-        hist.step.append(step)
-        hist.loss.append(stats.loss)
-        hist.lr.append(lr)
-        hist.elapsed_s.append(elapsed)
-        hist.scenes_seen += len(idx)
-        done = elapsed / budget.seconds
-        if budget.max_steps is not None:
-            done = max(done, step / budget.max_steps)
-        while marks and done >= marks[0]:
-            marks.pop(0)
-            validate(step)
-        if on_step is not None:
-            on_step(step, stats.loss, lr, min(done, 1.0))
-    if marks and val_batches and (not hist.val_step or hist.val_step[-1] != step):
-        validate(step)
-    hist.epochs = hist.scenes_seen / len(train_graphs)
-    model.eval()
-    return model, hist
 
 
 # --------------------------------------------------------------------------- stages
@@ -300,91 +183,6 @@ class _Stages:
             self.progress.console.log(text)
 
 
-HELDOUT_SEED_OFFSET = 1_000_003
-
-
-def write_shards_with_progress(
-    out_dir: Path,
-    num_scenes: int,
-    num_shards: int,
-    seed: int,
-    config: Any,
-    on_scene: Callable[[], None] | None = None,
-) -> list[Path]:
-    """Exactly :func:`womd_io.synthetic.write_synthetic_shards` (same shard names, same scenes
-    ``generate_scenario(seed, config, index=i)``, same bytes), with ``on_scene()`` called after
-    every scene so a progress bar can follow a stage that takes minutes."""
-    from womd_io.codec import scenario_to_proto
-    from womd_io.synthetic import generate_scenario
-    from womd_io.synthetic.shards import shard_name, shard_scene_indices
-    from womd_io.tfrecord import write_records
-
-    if num_scenes < 0 or num_shards < 1 or seed < 0:
-        raise ValueError(
-            f"need num_scenes >= 0, num_shards >= 1, seed >= 0; got {num_scenes}, "
-            f"{num_shards}, {seed}"
-        )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    for shard in range(num_shards):
-
-        def payloads(indices: range = shard_scene_indices(num_scenes, num_shards, shard)):
-            for i in indices:
-                scn = generate_scenario(seed, config, index=i)
-                yield scenario_to_proto(scn).SerializeToString()
-                if on_scene is not None:
-                    on_scene()
-
-        path = out_dir / shard_name(shard, num_shards)
-        write_records(path, payloads())
-        paths.append(path)
-    return paths
-
-
-def synthesise_split(
-    out: Path,
-    num_train: int,
-    num_heldout: int,
-    seed: int,
-    preset: str = "womd",
-    num_shards: int = 4,
-    on_scene: Callable[[], None] | None = None,
-) -> tuple[list[Path], list[Path]]:
-    """TFRecord shards of a training set (``seed``) and a held-out set (``seed`` +
-    :data:`HELDOUT_SEED_OFFSET`) under ``out/train`` and ``out/heldout``: the two sets share no
-    map or agent. ``on_scene()`` is called after every generated scene."""
-    from womd_io.synthetic import SynthConfig
-
-    synth = SynthConfig.preset(preset)
-    shards = max(1, min(num_shards, num_train))
-    train = write_shards_with_progress(out / "train", num_train, shards, seed, synth, on_scene)
-    held = write_shards_with_progress(
-        out / "heldout", num_heldout, 1, seed + HELDOUT_SEED_OFFSET, synth, on_scene
-    )
-    return train, held
-
-
-def convert_shards(shards: Sequence[Path], dst: Path, workers: int = 1) -> Path:
-    """:func:`womd_io.convert` without its own progress bar; raises when a shard fails."""
-    import womd_io
-
-    result = womd_io.convert(list(shards), dst, workers=workers, progress=False)
-    failed = [sh for sh in result.shards if sh.status == "failed"]
-    if failed:
-        raise RuntimeError(f"converting shards into {dst} failed: {failed[0].error}")
-    return dst
-
-
-def load_graphs(
-    parquet: Path, cache_root: Path, config: GraphConfig, workers: int = 1
-) -> list[SceneGraph]:
-    """Build (or reuse) the graph cache of ``parquet`` for ``config`` and read every scene."""
-    from scenegraph.cache import build_cache, open_cache
-
-    cache = open_cache(build_cache(parquet, cache_root, config, workers=workers), config)
-    return [cache[i] for i in range(len(cache))]
-
-
 def _synthesise(cfg: DemoConfig, stages: _Stages) -> tuple[list[Path], list[Path]]:
     total = cfg.num_train + cfg.num_heldout
     stages.start("synthesise", total)
@@ -394,9 +192,12 @@ def _synthesise(cfg: DemoConfig, stages: _Stages) -> tuple[list[Path], list[Path
         done[0] += 1
         stages.update("synthesise", completed=done[0], info=f"scene {done[0]}/{total}")
 
-    shards = synthesise_split(
-        cfg.out / "synthetic", cfg.num_train, cfg.num_heldout, cfg.seed, cfg.synth_preset,
-        cfg.num_shards, tick,
+    from womd_io.synthetic import SynthConfig
+    from womd_io.synthetic.shards import write_synthetic_split
+
+    shards = write_synthetic_split(
+        cfg.out / "synthetic", cfg.num_train, cfg.num_heldout, cfg.seed,
+        SynthConfig.preset(cfg.synth_preset), cfg.num_shards, tick,
     )  # fmt: skip
     stages.finish("synthesise", f"{cfg.num_train} train + {cfg.num_heldout} held-out scenes")
     return shards
@@ -405,10 +206,14 @@ def _synthesise(cfg: DemoConfig, stages: _Stages) -> tuple[list[Path], list[Path
 def _convert(
     cfg: DemoConfig, stages: _Stages, shards: tuple[list[Path], list[Path]]
 ) -> tuple[Path, Path]:
+    import womd_io
+
     stages.start("convert", 2)
     dirs = []
     for k, (name, src) in enumerate(zip(("train", "heldout"), shards, strict=True)):
-        dirs.append(convert_shards(src, cfg.out / "parquet" / name, cfg.workers))
+        dst = cfg.out / "parquet" / name
+        womd_io.convert(src, dst, workers=cfg.workers, progress=False).raise_for_failure()
+        dirs.append(dst)
         stages.update("convert", completed=k + 1)
     stages.finish("convert", f"Parquet in {cfg.out / 'parquet'}")
     return dirs[0], dirs[1]
@@ -417,6 +222,8 @@ def _convert(
 def _graphs(
     cfg: DemoConfig, stages: _Stages, parquet: tuple[Path, Path]
 ) -> tuple[list[SceneGraph], list[SceneGraph]]:
+    from sparmodel.data import load_graphs
+
     gcfg = cfg.graph_config()
     stages.start("graphs", 2)
     out: list[list[SceneGraph]] = []
@@ -427,59 +234,18 @@ def _graphs(
     return out[0], out[1]
 
 
-def read_parquet_scenarios(path: Path) -> list[Scenario]:
-    import womd_io
-
-    return list(womd_io.read_scenarios(path))
-
-
-def _read_tfrecord(path: Path) -> list[Scenario]:
-    import womd_io
-
-    return list(womd_io.read_tfrecord_scenarios(path))
-
-
-def predict_all(model: torch.nn.Module, graphs: Sequence[SceneGraph], batch: int) -> Predictions:
-    from sparmodel.predict import predict_graphs
-    from sparmodel.predictions import Predictions
-
-    return Predictions.concat([p for _, p in predict_graphs(model, graphs, batch_size=batch)])
-
-
-def constant_velocity_predictions(scenarios: Sequence[Scenario]) -> Predictions:
-    """Constant velocity for every ``tracks_to_predict`` object, as global :class:`Predictions`
-    (one mode, score 1) for the pictures."""
-    from sparmodel.baselines_cv import constant_velocity_scenario
-    from sparmodel.predictions import STEPS_10HZ, Predictions
-
-    parts = []
-    for s in scenarios:
-        ttp = np.asarray(s.tracks_to_predict, dtype=np.int64)
-        if ttp.size == 0:
-            continue
-        parts.append(
-            Predictions(
-                scenario_id=(s.scenario_id,) * len(ttp),
-                object_id=s.tracks.object_id[ttp],
-                trajectories=constant_velocity_scenario(s),
-                scores=np.ones((len(ttp), 1), np.float32),
-                steps=STEPS_10HZ,
-            )
-        )
-    if not parts:
-        raise ValueError("no tracks_to_predict objects to predict")
-    return Predictions.concat(parts)
-
-
 def _real_scene(
     cfg: DemoConfig, model: torch.nn.Module, path: Path, report_dir: Path
 ) -> dict[str, Any]:
     """Predict and draw the real WOMD scene(s) of ``path``; metrics for information only."""
+    import womd_io
     from scenegraph.build import build_scene_graph
 
+    from sparmodel.baselines_cv import constant_velocity_predictions
     from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
+    from sparmodel.predict import predict_all
 
-    scenarios = _read_tfrecord(path)
+    scenarios = list(womd_io.read_tfrecord_scenarios(path))
     if not scenarios:
         raise ValueError(f"{path}: no scenarios")
     gcfg = cfg.graph_config()
@@ -505,48 +271,70 @@ def _real_scene(
     return info
 
 
-def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = True) -> DemoResult:
-    """Run every stage (see the module docstring); returns a :class:`DemoResult`."""
+def _train(
+    cfg: DemoConfig, stages: _Stages, tcfg: TrainConfig, train_graphs: list[SceneGraph],
+    held_graphs: list[SceneGraph],
+) -> tuple[TrainResult, TrainHistory]:  # fmt: skip
+    """Stage 4: :func:`sparmodel.train.train` for the time budget into ``out/model`` (a previous
+    demo run there is replaced), validating on the first ``val_scenes`` held-out scenes."""
     import torch
 
-    from sparmodel.checkpoint import save_checkpoint
+    from sparmodel.data import SceneDataset
+    from sparmodel.train import StepRecord, TrainHistory, train
+
+    run_dir = Path(tcfg.out)
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    torch.set_num_threads(cfg.threads if cfg.threads is not None else auto_threads())
+    hist = TrainHistory()
+    seconds = cfg.minutes * 60.0
+    stages.start("train", seconds)
+
+    def on_step(rec: StepRecord) -> None:
+        hist.on_step(rec)
+        stages.update(
+            "train", completed=rec.progress * seconds,
+            info=f"step {rec.step}  loss {rec.loss:.3f}  lr {rec.lr:.1e}",
+        )  # fmt: skip
+
+    val = SceneDataset(held_graphs[: cfg.val_scenes]) if cfg.val_scenes else None
+    result = train(tcfg, SceneDataset(train_graphs), val, on_step=on_step)
+    result.model.eval()
+    hist.add_validation(result.metrics)
+    atomic_write_text(run_dir / "history.json", json.dumps(hist.to_dict()))
+    stages.finish(
+        "train", f"{len(hist.step)} steps, {hist.epochs:.1f} epochs, "
+        f"final loss {hist.loss[-1]:.3f}" if hist.loss else "no steps",
+    )  # fmt: skip
+    return result, hist
+
+
+def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = True) -> DemoResult:
+    """Run every stage (see the module docstring); returns a :class:`DemoResult`."""
+    import womd_io
+
+    from sparmodel.baselines_cv import constant_velocity_predictions
     from sparmodel.evaluate import evaluate_constant_velocity, evaluate_predictions
+    from sparmodel.predict import predict_all
 
     t_all = time.perf_counter()
     cfg.out.mkdir(parents=True, exist_ok=True)
     report_dir = cfg.out / "report"
     womd_path = find_womd_sample(cfg.womd) if (cfg.womd or cfg.search_womd) else None
     model_cfg = cfg.model_config()
-    budget = cfg.budget()
+    tcfg = cfg.train_config(cfg.out / "model", cfg.out / "graphs" / "train")
     with _Stages(console, progress) as stages:
         shards = _synthesise(cfg, stages)
         parquet = _convert(cfg, stages, shards)
         train_graphs, held_graphs = _graphs(cfg, stages, parquet)
-
-        stages.start("train", budget.seconds)
-
-        def on_step(step: int, loss: float, lr: float, frac: float) -> None:
-            stages.update(
-                "train", completed=frac * budget.seconds,
-                info=f"step {step}  loss {loss:.3f}  lr {lr:.1e}",
-            )  # fmt: skip
-
-        torch.manual_seed(cfg.seed)
-        model, hist = train_for_budget(model_cfg, train_graphs, budget, held_graphs, on_step)
-        ckpt = save_checkpoint(
-            cfg.out / "model" / "model.pt", model, model_cfg, epoch=int(hist.epochs),
-            global_step=len(hist.step), train_config={"demo": _jsonable(asdict(cfg)),
-                                                      "budget": asdict(budget)},
-            include_rng=False,
-        )  # fmt: skip
-        atomic_write_text(cfg.out / "model" / "history.json", json.dumps(hist.to_dict()))
-        stages.finish(
-            "train", f"{len(hist.step)} steps, {hist.epochs:.1f} epochs, "
-            f"final loss {hist.loss[-1]:.3f}" if hist.loss else "no steps",
-        )  # fmt: skip
+        result, hist = _train(cfg, stages, tcfg, train_graphs, held_graphs)
+        model = result.model
+        if result.last_checkpoint is None:
+            raise RuntimeError(f"training wrote no checkpoint into {cfg.out / 'model'}")
+        ckpt = result.last_checkpoint
 
         stages.start("evaluate", 3)
-        held_scenarios = read_parquet_scenarios(parquet[1])
+        held_scenarios = list(womd_io.read_scenarios(parquet[1]))
         stages.update("evaluate", completed=1, info="model predictions")
         preds = predict_all(model, held_graphs, cfg.batch_scenes)
         model_m = evaluate_predictions(preds, held_scenarios)
@@ -584,7 +372,7 @@ def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = T
                 real = {"path": str(womd_path), "error": str(exc)}
                 stages.log(f"[yellow]real WOMD sample {womd_path} not drawn: {exc}")
         timings = dict(stages.timings)
-        info = _report_info(cfg, model_cfg, budget, hist, timings, womd_path, real, ckpt)
+        info = _report_info(cfg, model_cfg, tcfg, result, hist, timings, womd_path, real)
         md, js = rep.write_metrics(
             report_dir, {"SparScene (this run)": model_m, "constant velocity": cv_m}, head, info
         )
@@ -599,35 +387,34 @@ def run_demo(cfg: DemoConfig, console: Console | None = None, progress: bool = T
     )  # fmt: skip
 
 
-def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
-
-
 def _report_info(
     cfg: DemoConfig,
     model_cfg: ModelConfig,
-    budget: BudgetConfig,
+    tcfg: TrainConfig,
+    result: TrainResult,
     hist: TrainHistory,
     timings: dict[str, float],
     womd_path: Path | None,
     real: dict[str, Any] | None,
-    ckpt: Path,
 ) -> dict[str, Any]:
     import torch
+    from womd_io.synthetic.shards import HELDOUT_SEED_OFFSET
 
     from sparmodel.model import SparSceneModel
 
     params = sum(p.numel() for p in SparSceneModel(model_cfg).parameters())
     info: dict[str, Any] = {
         "data": f"{cfg.num_train} training + {cfg.num_heldout} held-out synthetic scenes "
-        f"(preset {cfg.synth_preset!r}, seeds {cfg.seed} / {cfg.seed + 1_000_003})",
+        f"(preset {cfg.synth_preset!r}, seeds {cfg.seed} / {cfg.seed + HELDOUT_SEED_OFFSET})",
         "graphs": cfg.graph_config().describe(),
         "model": f"preset {cfg.model_preset!r}, variant {model_cfg.variant}, {params:,} parameters"
         + (f", overrides {cfg.model_overrides}" if cfg.model_overrides else ""),
-        "training": f"{len(hist.step)} steps of {budget.batch_scenes} scenes "
-        f"({hist.epochs:.1f} epochs) in {cfg.minutes:g} min, AdamW lr {budget.lr:g} "
-        f"cosine to {budget.min_lr:g}, torch CPU threads {torch.get_num_threads()}",
-        "checkpoint": str(ckpt),
+        "training": f"{len(hist.step)} steps of {tcfg.batch_scenes} scenes "
+        f"({hist.epochs:.1f} epochs) in {cfg.minutes:g} min (ended by {result.stopped}, "
+        f"{result.train_time_s:.0f} s of training), AdamW lr {tcfg.lr:g} with "
+        f"{tcfg.warmup_steps} warm-up steps, cosine to {tcfg.min_lr:g}, torch CPU threads "
+        f"{torch.get_num_threads()}",
+        "checkpoint": str(result.last_checkpoint),
         "stage timings (s)": ", ".join(f"{k} {v:.1f}" for k, v in timings.items()),
     }
     if hist.val_min_fde:

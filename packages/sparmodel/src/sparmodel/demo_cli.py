@@ -37,7 +37,7 @@ def register(app: typer.Typer) -> None:
         "demo", help=DEMO_HELP, epilog="Example: sparmodel demo --out demo_out --minutes 3"
     )
     def demo_cmd(
-        out: Path = typer.Option(Path("demo_out"), "--out", help="output folder (created)"),
+        out: Path = typer.Option(defaults.out, "--out", help="output folder (created)"),
         minutes: float = typer.Option(
             defaults.minutes, "--minutes", min=0.05, help="training budget, minutes of wall time"
         ),
@@ -51,7 +51,9 @@ def register(app: typer.Typer) -> None:
             None, "--womd", help="real WOMD TFRecord (or folder) to draw predictions on"
         ),
         no_womd: bool = typer.Option(False, "--no-womd", help="do not look for the real sample"),
-        seed: int = typer.Option(0, "--seed", help="seed of data, initialisation and batches"),
+        seed: int = typer.Option(
+            defaults.seed, "--seed", help="seed of data, initialisation and batches"
+        ),
         pictures: int = typer.Option(
             defaults.pictures, "--pictures", min=0, help="held-out scenes drawn"
         ),

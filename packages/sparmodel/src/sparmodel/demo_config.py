@@ -1,9 +1,9 @@
-"""Configuration of ``sparmodel demo`` and of time-budgeted training (no heavy imports, so
-``sparmodel --help`` can read the defaults without loading numpy, torch or matplotlib)."""
+"""Configuration of ``sparmodel demo`` (no heavy imports, so ``sparmodel --help`` can read the
+defaults without loading numpy, torch or matplotlib). Its training is a
+:class:`sparmodel.config.TrainConfig` (:meth:`DemoConfig.train_config`)."""
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from scenegraph.config import GraphConfig
 
-    from sparmodel.config import ModelConfig
+    from sparmodel.config import ModelConfig, TrainConfig
 
 #: ModelConfig fields the demo changes from the ``cpu-small`` preset (see DemoConfig)
 DEFAULT_MODEL_OVERRIDES: dict[str, Any] = {}
@@ -22,58 +22,16 @@ DEFAULT_MODEL_OVERRIDES: dict[str, Any] = {}
 
 
 @dataclass(frozen=True)
-class BudgetConfig:
-    """Time-budgeted training (the demo's and the ablation study's loop).
-
-    ``seconds`` of optimiser work (validation passes are not counted); the learning rate warms
-    up linearly over ``warmup_steps`` and then follows a cosine from ``lr`` to ``min_lr`` over
-    the elapsed fraction of ``seconds``. ``batch_scenes`` scenes per step (block-diagonal batch);
-    ``val_points`` evaluations of the held-out loss / minFDE along the way (for the curve).
-    ``max_steps`` stops earlier (tests); ``threads`` sets ``torch.set_num_threads`` (None keeps).
-    """
-
-    seconds: float
-    batch_scenes: int = 8
-    lr: float = 1e-3
-    min_lr: float = 1e-5
-    weight_decay: float = 1e-4
-    warmup_steps: int = 20
-    grad_clip: float | None = 5.0
-    seed: int = 0
-    val_points: int = 6
-    val_scenes: int = 32
-    max_steps: int | None = None
-    threads: int | None = None
-
-    def __post_init__(self) -> None:
-        if not self.seconds > 0:
-            raise ValueError(f"BudgetConfig.seconds must be > 0, got {self.seconds}")
-        if self.batch_scenes < 1:
-            raise ValueError(f"BudgetConfig.batch_scenes must be >= 1, got {self.batch_scenes}")
-        if not 0 <= self.min_lr <= self.lr:
-            raise ValueError(f"BudgetConfig: need 0 <= min_lr <= lr, got {self.min_lr}, {self.lr}")
-        if self.warmup_steps < 0 or self.val_points < 0 or self.val_scenes < 0:
-            raise ValueError("BudgetConfig.warmup_steps, val_points and val_scenes must be >= 0")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"BudgetConfig.max_steps must be >= 1, got {self.max_steps}")
-
-    def lr_at(self, step: int, fraction: float) -> float:
-        """Learning rate of optimiser step ``step`` when ``fraction`` of the budget is spent."""
-        f = min(max(fraction, 0.0), 1.0)
-        cos = self.min_lr + (self.lr - self.min_lr) * 0.5 * (1.0 + math.cos(math.pi * f))
-        if self.warmup_steps and step < self.warmup_steps:
-            cos *= (step + 1) / self.warmup_steps
-        return cos
-
-
-@dataclass(frozen=True)
 class DemoConfig:
     """Everything ``sparmodel demo`` takes.
 
     ``scenes`` synthetic scenes in all, of which ``heldout_fraction`` (at least
     ``min_heldout``) are generated with another seed and used only for evaluation;
     ``minutes`` of training; ``womd`` the real WOMD sample (None: look in the default places,
-    ``False``-like empty path disables); ``pictures`` held-out scenes drawn.
+    ``False``-like empty path disables); ``pictures`` held-out scenes drawn; ``val_scenes``
+    the first held-out scenes validated on after every epoch (the training curve; 0: none);
+    ``max_steps`` ends training earlier (tests); ``threads`` sets ``torch.set_num_threads``
+    (None: :func:`auto_threads`).
     """
 
     out: Path = Path("demo_out")
@@ -97,6 +55,7 @@ class DemoConfig:
     workers: int = 1
     max_steps: int | None = None
     threads: int | None = None
+    val_scenes: int = 32
 
     def __post_init__(self) -> None:
         if not self.minutes > 0:
@@ -113,6 +72,10 @@ class DemoConfig:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.batch_scenes < 1:
             raise ValueError(f"batch_scenes must be >= 1, got {self.batch_scenes}")
+        if self.val_scenes < 0:
+            raise ValueError(f"val_scenes must be >= 0, got {self.val_scenes}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         from womd_io.synthetic import SynthConfig
 
         SynthConfig.preset(self.synth_preset)  # raises naming the known presets
@@ -143,15 +106,18 @@ class DemoConfig:
             self.model_preset, variant=self.variant, **dict(self.model_overrides)
         )
 
-    def budget(self) -> BudgetConfig:
-        return BudgetConfig(
-            seconds=60.0 * self.minutes,
-            batch_scenes=self.batch_scenes,
-            lr=self.lr,
+    def train_config(self, run_dir: Path, train_cache: Path) -> TrainConfig:
+        """The training of the demo: :meth:`TrainConfig.cpu_budget` for ``minutes`` (or
+        ``max_steps``) into ``run_dir``; ``train_cache`` is the cache the in-memory training
+        graphs come from, so ``run_dir/run.toml`` repeats the run with ``sparmodel train``."""
+        from sparmodel.config import TrainConfig
+
+        return TrainConfig.cpu_budget(
+            str(train_cache), str(run_dir), preset=self.model_preset, variant=self.variant,
+            model_overrides=dict(self.model_overrides), time_budget_s=60.0 * self.minutes,
+            max_steps=self.max_steps, batch_scenes=self.batch_scenes, lr=self.lr,
             seed=self.seed,
-            max_steps=self.max_steps,
-            threads=self.threads if self.threads is not None else auto_threads(),
-        )
+        )  # fmt: skip
 
 
 def auto_threads() -> int:

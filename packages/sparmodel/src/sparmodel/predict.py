@@ -65,6 +65,16 @@ def predict_graphs(
             progress(g.num_scenes)
 
 
+def predict_all(
+    model: torch.nn.Module,
+    graphs: Sequence[SceneGraph],
+    batch_size: int = 8,
+    device: torch.device | str | None = None,
+) -> Predictions:
+    """The global predictions of every ``tracks_to_predict`` agent of ``graphs``, in order."""
+    return Predictions.concat([p for _, p in predict_graphs(model, graphs, batch_size, device)])
+
+
 def required_from_graph(graph: SceneGraph) -> dict[str, list[int]]:
     """scenario id -> object ids of its ``tracks_to_predict`` agents (every scene is listed)."""
     out: dict[str, list[int]] = {s: [] for s in graph.scenario_ids}

@@ -143,6 +143,17 @@ class ConvertReport:
     def num_scenarios(self) -> int:
         return sum(s.num_scenarios for s in self.shards)
 
+    def raise_for_failure(self) -> ConvertReport:
+        """``self`` when no shard failed, else :class:`womd_io.errors.InputError` (exit 1)
+        naming the first failed shard and its error."""
+        failed = [s for s in self.shards if s.status == "failed"]
+        if failed:
+            raise InputError(
+                f"converting into {self.out_dir}: shard {failed[0].source} failed "
+                f"({failed[0].error}); {len(failed)} of {len(self.shards)} shards failed"
+            )
+        return self
+
 
 def fingerprint(path: str | os.PathLike[str], with_hash: bool = True) -> dict[str, Any]:
     """``{"size", "mtime_ns", "crc32c"}`` of a local source file, ``{"size", "version",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from .config import SynthConfig
@@ -27,13 +27,15 @@ def write_synthetic_shards(
     num_shards: int,
     seed: int,
     config: SynthConfig = SynthConfig(),
+    on_scene: Callable[[], None] | None = None,
 ) -> list[Path]:
     """Write ``num_scenes`` scenes (indices ``0..num_scenes-1`` of ``seed``) into ``num_shards``
     TFRecord files under ``out_dir`` and return their paths.
 
     Scene ``i`` is ``generate_scenario(seed, config, index=i)`` whatever the shard count, so
     the same seed always gives the same scenes. Each shard is written atomically by
-    ``womd_io.tfrecord.write_records`` (temporary name, then rename).
+    ``womd_io.tfrecord.write_records`` (temporary name, then rename). ``on_scene()`` is called
+    after every generated scene (a progress bar for a stage that takes minutes).
     """
     if num_scenes < 0:
         raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")
@@ -55,8 +57,35 @@ def write_synthetic_shards(
                 yield scenario_to_proto(
                     generate_scenario(seed, config, index=i)
                 ).SerializeToString()
+                if on_scene is not None:
+                    on_scene()
 
         path = out / shard_name(shard, num_shards)
         write_records(path, payloads())
         paths.append(path)
     return paths
+
+
+#: seed distance of a held-out set from its training set (:func:`write_synthetic_split`)
+HELDOUT_SEED_OFFSET = 1_000_003
+
+
+def write_synthetic_split(
+    out_dir: str | Path,
+    num_train: int,
+    num_heldout: int,
+    seed: int,
+    config: SynthConfig = SynthConfig(),
+    num_shards: int = 4,
+    on_scene: Callable[[], None] | None = None,
+) -> tuple[list[Path], list[Path]]:
+    """Shards of a training set (``seed``, up to ``num_shards`` files under ``out_dir/train``)
+    and of a held-out set (``seed`` + :data:`HELDOUT_SEED_OFFSET`, one file under
+    ``out_dir/heldout``): drawn from different seed streams, the two share no map or agent."""
+    out = Path(out_dir)
+    shards = max(1, min(num_shards, num_train))
+    train = write_synthetic_shards(out / "train", num_train, shards, seed, config, on_scene)
+    held = write_synthetic_shards(
+        out / "heldout", num_heldout, 1, seed + HELDOUT_SEED_OFFSET, config, on_scene
+    )
+    return train, held
