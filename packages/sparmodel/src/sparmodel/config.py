@@ -252,12 +252,12 @@ class TrainConfig:
         """The CPU recipe of ``sparmodel demo`` and of the synthetic studies: the
         ``cpu-small`` model, 8 scenes per step, AdamW lr 1e-3 with a 20-step warm-up and a
         cosine to 1e-5, no epoch end (give ``time_budget_s`` or ``max_steps``), in-process
-        data loading, no AMP, no TensorBoard pictures, no progress bar; ``overrides``
-        replace any field."""
+        data loading, no AMP, no TensorBoard, no progress bar, only the newest epoch
+        checkpoint kept (besides ``last.pt``); ``overrides`` replace any field."""
         recipe: dict[str, Any] = dict(
             preset="cpu-small", epochs=0, batch_scenes=8, lr=1e-3, min_lr=1e-5,
             warmup_steps=20, workers=0, device="cpu", amp=False, progress=False,
-            logger="none", pictures=0,
+            logger="none", pictures=0, keep=1,
         )  # fmt: skip
         return cls(cache=cache, out=out, **{**recipe, **overrides})
 
