@@ -54,6 +54,12 @@ def test_report_files(demo_run: DemoResult) -> None:
     assert len(list((out / "synthetic" / "train").glob("*.tfrecord*"))) == 2
     assert (out / "parquet" / "heldout" / "manifest.json").is_file()
     assert (out / "model" / "history.json").is_file()
+    # the model folder is a sparmodel train run: its records, run file and TensorBoard events
+    records = [json.loads(x) for x in (out / "model" / "metrics.jsonl").read_text().splitlines()]
+    assert records[-1]["global_step"] == demo_run.history.step[-1] == 120
+    assert demo_run.history.val_step == [r["global_step"] for r in records]
+    assert (out / "model" / "run.toml").is_file() and (out / "model" / "tensorboard").is_dir()
+    assert demo_run.checkpoint == out / "model" / "last.pt"
 
 
 @pytest.mark.slow

@@ -64,6 +64,7 @@ def test_demo_trains_with_the_cpu_budget_recipe(tmp_path: Path) -> None:
     assert (t.time_budget_s, t.max_steps, t.epochs) == (150.0, None, 0)
     assert (t.batch_scenes, t.lr, t.min_lr, t.warmup_steps, t.seed) == (4, 2e-3, 1e-5, 20, 3)
     assert (t.device, t.workers, t.amp, t.progress) == ("cpu", 0, False, False)
+    assert (t.logger, t.pictures, t.keep) == ("tensorboard", 0, 1)
     assert t.model_config() == cfg.model_config()
     assert (t.out, t.cache) == (str(tmp_path / "model"), str(tmp_path / "graphs"))
     assert with_overrides(cfg, max_steps=7).train_config(tmp_path, tmp_path).max_steps == 7

@@ -12,7 +12,7 @@ Stages (each reads only the artifact of the stage before it, as in ``docs/design
    the ``cpu-small`` model, AdamW and a cosine decay over the *time* budget (the step count is
    not known in advance on a shared CPU), on the graphs in memory, validating on the first
    held-out scenes after every epoch; the run folder is ``model/`` (``last.pt``,
-   ``metrics.jsonl``, ``run.toml``);
+   ``metrics.jsonl``, ``run.toml``, ``tensorboard/``);
 5. **evaluate**: held-out scenes through the official-metrics code
    (:func:`sparmodel.evaluate.evaluate_predictions`) against constant velocity scored by the same
    code (:func:`sparmodel.evaluate.evaluate_constant_velocity`);

@@ -108,15 +108,16 @@ class DemoConfig:
 
     def train_config(self, run_dir: Path, train_cache: Path) -> TrainConfig:
         """The training of the demo: :meth:`TrainConfig.cpu_budget` for ``minutes`` (or
-        ``max_steps``) into ``run_dir``; ``train_cache`` is the cache the in-memory training
-        graphs come from, so ``run_dir/run.toml`` repeats the run with ``sparmodel train``."""
+        ``max_steps``) into ``run_dir``, with TensorBoard scalars in ``run_dir/tensorboard``;
+        ``train_cache`` is the cache the in-memory training graphs come from, so
+        ``run_dir/run.toml`` repeats the run with ``sparmodel train``."""
         from sparmodel.config import TrainConfig
 
         return TrainConfig.cpu_budget(
             str(train_cache), str(run_dir), preset=self.model_preset, variant=self.variant,
             model_overrides=dict(self.model_overrides), time_budget_s=60.0 * self.minutes,
             max_steps=self.max_steps, batch_scenes=self.batch_scenes, lr=self.lr,
-            seed=self.seed,
+            seed=self.seed, logger="tensorboard",
         )  # fmt: skip
 
 

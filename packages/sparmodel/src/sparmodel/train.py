@@ -443,17 +443,23 @@ def _log_pictures(
 
 
 @dataclass
+class _Clock:
+    """The training clock (seconds of batch fetching and optimiser steps), shared by the run
+    and its lr schedule."""
+
+    seconds: float = 0.0
+
+
+@dataclass
 class _Run:
     """Everything :func:`_setup` builds for one invocation of :func:`train`, plus the counters
-    the epochs advance (``global_step``, ``train_time_s``, the last checkpoint written)."""
+    the epochs advance (``global_step``, the clock, the last checkpoint written)."""
 
     cfg: TrainConfig
     rank: int
     world: int
     device: torch.device
     created_group: bool
-    out: Path
-    model_cfg: ModelConfig
     model: nn.Module
     ddp_model: nn.Module
     train_set: SceneDataset
@@ -464,6 +470,7 @@ class _Run:
     schedule: Schedule
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LambdaLR
+    clock: _Clock
     amp_dtype: torch.dtype | None
     scaler: torch.amp.GradScaler | None
     logger: RunLogger
@@ -471,9 +478,16 @@ class _Run:
     resumed: bool
     start_epoch: int = 0
     global_step: int = 0
-    train_time_s: float = 0.0
     saved_path: Path | None = None
     last_save: float = field(default_factory=time.monotonic)
+
+    @property
+    def out(self) -> Path:
+        return Path(self.cfg.out)
+
+    @property
+    def model_cfg(self) -> ModelConfig:
+        return self.cfg.model_config()
 
     @property
     def last_path(self) -> Path:
@@ -483,7 +497,7 @@ class _Run:
         return f"{epoch + 1}/{self.cfg.epochs}" if self.cfg.epochs else f"{epoch + 1}"
 
     def finished(self) -> bool:
-        return self.schedule.finished(self.global_step, self.train_time_s)
+        return self.schedule.finished(self.global_step, self.clock.seconds)
 
     def save(self, path: Path, epoch: int, sampler_state: dict[str, int],
              record: dict[str, Any]) -> Path:  # fmt: skip
@@ -521,41 +535,38 @@ def _val_loader(
     return make_loader(val_set, sampler, cfg.workers, device.type == "cuda")
 
 
-def _setup(cfg: TrainConfig, train_set: SceneDataset | None, val_set: SceneDataset | None) -> _Run:
-    """Check the run folder, build model, data, optimizer and schedule, restore a checkpoint
-    (``--resume``) and wrap the model in DDP when there are several ranks."""
+def _open_run_folder(
+    cfg: TrainConfig, rank: int, has_val: bool
+) -> tuple[dict[str, Any] | None, RunLogger, Any]:
+    """Refuse a folder that would mix runs; on rank 0 create it, write ``run.toml`` and open the
+    logger and the keep policy. Returns (the checkpoint to resume or None, logger, keeper)."""
     from sparmodel.checkpoint import CheckpointKeeper
     from sparmodel.run_config import write_run_config
     from sparmodel.tracking import NullLogger, open_logger
 
-    rank, world, device, created_group = _setup_distributed(cfg.device)
     out = Path(cfg.out)
-    _check_run_folder(cfg, out, val_set is not None or cfg.val_cache is not None)
-    model_cfg = cfg.model_config()
+    _check_run_folder(cfg, out, has_val)
     ckpt: dict[str, Any] | None = None
     if cfg.resume:
         ckpt = load_checkpoint(out / LAST_CHECKPOINT, map_location="cpu")
-        saved = ModelConfig.from_json(ckpt["config"])
-        if saved != model_cfg:
+        saved, wanted = ModelConfig.from_json(ckpt["config"]), cfg.model_config()
+        if saved != wanted:
             raise ValueError(
                 f"--resume: model config in {out / LAST_CHECKPOINT} differs from the requested "
-                f"one: {saved} vs {model_cfg}"
+                f"one: {saved} vs {wanted}"
             )
-    logger: RunLogger = NullLogger()
-    keeper: CheckpointKeeper | None = None
-    if rank == 0:
-        logger = open_logger(cfg.logger, out, int(ckpt["global_step"]) if ckpt else None)
-        out.mkdir(parents=True, exist_ok=True)
-        write_run_config(cfg, out)
-        keeper = CheckpointKeeper(out, cfg.keep, cfg.keep_best)
+    if rank != 0:
+        return ckpt, NullLogger(), None
+    logger = open_logger(cfg.logger, out, int(ckpt["global_step"]) if ckpt else None)
+    out.mkdir(parents=True, exist_ok=True)
+    write_run_config(cfg, out)
+    return ckpt, logger, CheckpointKeeper(out, cfg.keep, cfg.keep_best)
 
-    seed_everything(cfg.seed)
-    model = SparSceneModel(model_cfg).to(device)
-    if rank == 0 and ckpt is None:
-        counts = count_parameters(model)
-        print("parameters per module: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
-    if train_set is None:
-        train_set = SceneDataset(cfg.cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
+
+def _training_batches(
+    cfg: TrainConfig, train_set: SceneDataset, world: int, rank: int
+) -> tuple[SceneBatchSampler, int]:
+    """The shuffling sampler of this rank and the steps of every epoch."""
     sizes = train_set.node_counts() if cfg.max_nodes is not None else len(train_set)
     sampler = SceneBatchSampler(
         sizes, cfg.batch_scenes, cfg.max_nodes, shuffle=True, seed=cfg.seed,
@@ -566,23 +577,46 @@ def _setup(cfg: TrainConfig, train_set: SceneDataset | None, val_set: SceneDatas
         steps_per_epoch = min(steps_per_epoch, cfg.max_steps_per_epoch)
     if steps_per_epoch == 0:
         raise ValueError(f"training cache {cfg.cache} gives no batches")
+    return sampler, steps_per_epoch
+
+
+def _schedule(cfg: TrainConfig, steps_per_epoch: int) -> Schedule:
     planned = steps_per_epoch * cfg.epochs if cfg.epochs else None
     if cfg.max_steps is not None:
         planned = min(planned, cfg.max_steps) if planned is not None else cfg.max_steps
-    schedule = Schedule(cfg.lr, cfg.min_lr, planned, cfg.time_budget_s, cfg.warmup_steps)
-    optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
-    clock: list[_Run] = []  # the run, once built: the scheduler reads its training clock
-    scheduler = make_scheduler(optimizer, schedule, lambda: clock[0].train_time_s if clock else 0.0)
-    amp_dtype, scaler = _amp(cfg, device)
+    return Schedule(cfg.lr, cfg.min_lr, planned, cfg.time_budget_s, cfg.warmup_steps)
+
+
+def _setup(cfg: TrainConfig, train_set: SceneDataset | None, val_set: SceneDataset | None) -> _Run:
+    """Check the run folder, build model, data, optimizer and schedule, restore a checkpoint
+    (``--resume``) and wrap the model in DDP when there are several ranks."""
+    rank, world, device, created_group = _setup_distributed(cfg.device)
+    ckpt, logger, keeper = _open_run_folder(
+        cfg, rank, val_set is not None or cfg.val_cache is not None
+    )
+    seed_everything(cfg.seed)
+    model = SparSceneModel(cfg.model_config()).to(device)
+    if rank == 0 and ckpt is None:
+        counts = count_parameters(model)
+        print("parameters per module: " + ", ".join(f"{k} {v:,}" for k, v in counts.items()))
+    if train_set is None:
+        train_set = SceneDataset(cfg.cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
     if val_set is None and cfg.val_cache is not None:
         val_set = SceneDataset(cfg.val_cache, verify=cfg.verify, allow_partial=cfg.allow_partial)
-    val_loader = _val_loader(cfg, train_set, val_set, world, rank, device)
+    sampler, steps_per_epoch = _training_batches(cfg, train_set, world, rank)
+    schedule = _schedule(cfg, steps_per_epoch)
+    optimizer = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    clock = _Clock()
+    amp_dtype, scaler = _amp(cfg, device)
     run = _Run(
-        cfg, rank, world, device, created_group, out, model_cfg, model, model, train_set,
-        val_set, val_loader, sampler, steps_per_epoch, schedule, optimizer, scheduler,
-        amp_dtype, scaler, logger, keeper, resumed=ckpt is not None,
+        cfg=cfg, rank=rank, world=world, device=device, created_group=created_group,
+        model=model, ddp_model=model, train_set=train_set, val_set=val_set,
+        val_loader=_val_loader(cfg, train_set, val_set, world, rank, device), sampler=sampler,
+        steps_per_epoch=steps_per_epoch, schedule=schedule, optimizer=optimizer,
+        scheduler=make_scheduler(optimizer, schedule, lambda: clock.seconds), clock=clock,
+        amp_dtype=amp_dtype, scaler=scaler, logger=logger, keeper=keeper,
+        resumed=ckpt is not None,
     )  # fmt: skip
-    clock.append(run)
     if ckpt is not None:
         _restore(run, ckpt)
     if world > 1:
@@ -602,7 +636,7 @@ def _restore(run: _Run, ckpt: dict[str, Any]) -> None:
     run.sampler.load_state_dict(ckpt["sampler"])
     run.start_epoch, run.global_step = int(ckpt["epoch"]), int(ckpt["global_step"])
     record = json.loads(ckpt["metrics"]) if ckpt.get("metrics") else {}
-    run.train_time_s = float(record.get("train_time_s", 0.0))
+    run.clock.seconds = float(record.get("train_time_s", 0.0))
     run.saved_path = run.last_path
     if ckpt.get("rng") is not None:
         set_rng_state(ckpt["rng"])
@@ -647,7 +681,7 @@ def _run_epoch(
             f"checkpoint: {run.saved_path if run.saved_path else 'none'})",
         )  # fmt: skip
         now = time.perf_counter()
-        run.train_time_s += now - tick
+        run.clock.seconds += now - tick
         tick = now
         run.scheduler.step()
         run.global_step += 1
@@ -666,8 +700,8 @@ def _run_epoch(
             on_step(StepRecord(
                 step=g, epoch=epoch, epochs_done=epoch + (step + 1) / run.steps_per_epoch,
                 loss=stats.loss, lr=lr_now, grad_norm=stats.grad_norm, scenes=scenes,
-                elapsed_s=run.train_time_s,
-                progress=run.schedule.progress(g, run.train_time_s),
+                elapsed_s=run.clock.seconds,
+                progress=run.schedule.progress(g, run.clock.seconds),
             ))  # fmt: skip
         if (
             save_every is not None
@@ -684,7 +718,7 @@ def _save_partial(run: _Run, epoch: int, next_batch: int, extra: dict[str, Any])
     """``last.pt`` inside epoch ``epoch`` (0-based: epochs completed), resuming at batch
     ``next_batch``."""
     state = dict(run.sampler.state_dict(), start_batch=next_batch)
-    record = {"epoch": epoch, "global_step": run.global_step, "train_time_s": run.train_time_s,
+    record = {"epoch": epoch, "global_step": run.global_step, "train_time_s": run.clock.seconds,
               **extra}  # fmt: skip
     run.saved_path = run.save(run.last_path, epoch, state, record)
     run.last_save = time.monotonic()
@@ -705,7 +739,7 @@ def _epoch_record(run: _Run, epoch: int, totals: _EpochTotals, elapsed: float) -
         "lr": run.optimizer.param_groups[0]["lr"],
         "scenes_per_s": totals.scenes / max(elapsed, 1e-9),
         "epoch_time_s": elapsed,
-        "train_time_s": run.train_time_s,
+        "train_time_s": run.clock.seconds,
     }
     if totals.stopped:
         record["partial"] = True
@@ -785,13 +819,13 @@ def train(
         stopped = _end_reason(run)
     return TrainResult(
         model=run.model, config=run.model_cfg, metrics=metrics, last_checkpoint=run.saved_path,
-        stopped=stopped, train_time_s=run.train_time_s, global_step=run.global_step,
+        stopped=stopped, train_time_s=run.clock.seconds, global_step=run.global_step,
     )  # fmt: skip
 
 
 def _end_reason(run: _Run) -> str:
     s = run.schedule
-    if s.time_budget_s is not None and run.train_time_s >= s.time_budget_s:
+    if s.time_budget_s is not None and run.clock.seconds >= s.time_budget_s:
         return "time_budget"
     if run.cfg.max_steps is not None and run.global_step >= run.cfg.max_steps:
         return "max_steps"
