@@ -379,3 +379,16 @@ def test_test_split_and_validation_like_records_convert(
     back = list(read_scenarios(tmp_path / "out"))
     assert_scenarios_equal(back[0], short)
     assert scenario_to_proto(back[1]) == scenario_pb2.Scenario.FromString(sample_payload)
+
+
+def test_raise_for_failure_names_the_failed_shard(tmp_path: Path) -> None:
+    from womd_io.convert import ConvertReport, ShardResult
+    from womd_io.errors import InputError
+
+    ok = ShardResult(name="a", source="/data/a.tfrecord", status="done")
+    bad = ShardResult(name="b", source="/data/b.tfrecord", status="failed", error="record 3: bad")
+    assert ConvertReport(tmp_path, [ok]).raise_for_failure().shards == [ok]
+    with pytest.raises(
+        InputError, match=r"shard /data/b.tfrecord failed \(record 3: bad\); 1 of 2"
+    ):
+        ConvertReport(tmp_path, [ok, bad]).raise_for_failure()
