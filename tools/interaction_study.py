@@ -301,16 +301,42 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     return out
 
 
-def _model_config(run: str, preset: str, overrides: dict[str, Any]) -> Any:
-    """``variant[:option[+option]]``: the study's ``--model`` overrides, then the run's
-    options (:data:`RUN_OPTIONS`)."""
-    from sparmodel import ModelConfig
-
+def _model_fields(run: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """``variant[:option[+option]]`` -> (variant, ModelConfig fields): the study's ``--model``
+    overrides, then the run's options (:data:`RUN_OPTIONS`)."""
     variant, _, opts = run.partition(":")
     fields = dict(overrides)
     for opt in filter(None, opts.split("+")):
         fields.update(RUN_OPTIONS[opt])
+    return variant, fields
+
+
+def _model_config(run: str, preset: str, overrides: dict[str, Any]) -> Any:
+    from sparmodel import ModelConfig
+
+    variant, fields = _model_fields(run, overrides)
     return ModelConfig.preset(preset, variant=variant, **fields)
+
+
+def _train(
+    run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
+    overrides: dict[str, Any],
+) -> Any:  # fmt: skip
+    """``sparmodel.train`` (the demo's CPU recipe) for ``steps`` steps on the training graphs
+    in memory, in a temporary run folder; returns (model in eval mode, history)."""
+    import tempfile
+
+    from sparmodel import SceneDataset, TrainConfig, TrainHistory, train
+
+    variant, fields = _model_fields(run, overrides)
+    hist = TrainHistory()
+    with tempfile.TemporaryDirectory(prefix="interaction_study_") as tmp:
+        cfg = TrainConfig.cpu_budget(
+            "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
+            max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
+        )  # fmt: skip
+        model = train(cfg, SceneDataset(_DATA["train"]["graphs"]), on_step=hist.on_step).model
+    return model.eval(), hist
 
 
 def train_and_score(
@@ -319,14 +345,12 @@ def train_and_score(
 ) -> dict:  # fmt: skip
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
-    from sparmodel import BudgetConfig, predict_all, train_for_budget
+    from sparmodel import predict_all
 
     torch.set_num_threads(1)
-    tr, he = _DATA["train"], _DATA["heldout"]
-    budget = BudgetConfig(seconds=1e9, max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
-                          val_points=0)  # fmt: skip
+    he = _DATA["heldout"]
     t0 = time.perf_counter()
-    model, hist = train_for_budget(_model_config(run, preset, overrides), tr["graphs"], budget)
+    model, hist = _train(run, seed, steps, batch, lr, preset, overrides)
     train_s = time.perf_counter() - t0
     preds = predict_all(model, he["graphs"], 8)
     rec: dict[str, Any] = {

@@ -5,18 +5,19 @@ Public API (``from sparmodel import ...``; everything else is internal)::
 
     model      ModelConfig, SparSceneModel, ModelOutput, count_parameters, load_pretrained,
                export_onnx, onnx_session, run_onnx, load_model, Blocking, BLOCKING_CHOICES, BLOCKING_PRESETS
-    data       GraphBatch, SceneDataset, SceneBatchSampler, make_loader, collate_scenes
-    training   TrainConfig, train, TrainResult, train_step, make_optimizer
+    data       GraphBatch, SceneDataset, SceneBatchSampler, make_loader, collate_scenes,
+               load_graphs
+    training   TrainConfig, train, TrainResult, TrainHistory, StepRecord, Schedule, train_step,
+               make_optimizer, trajectory_loss
     metrics    compute_motion_metrics, MetricsConfig, MotionMetrics, GroundTruth, TrajectoryType,
-               object_metrics, joint_metrics, group_metrics, aggregate, ObjectMetrics, EVAL_TYPES
+               object_metrics, joint_metrics, group_metrics, aggregate, ObjectMetrics, EVAL_TYPES,
+               top_modes
     outputs    Predictions, JointPredictions, STEPS_10HZ, predictions_from_graph,
-               read_predictions, write_predictions, joint_from_marginal, predict_graphs,
+               read_predictions, write_predictions, joint_from_marginal, predict_graphs, predict_all,
                SubmissionHeader, read_submission, write_submission
     evaluation evaluate_predictions, evaluate_joint_predictions, evaluate_constant_velocity,
-               evaluate_model, constant_velocity_scenario
-    demo       DemoConfig, BudgetConfig, run_demo, train_for_budget, predict_all, load_graphs,
-               read_parquet_scenarios, convert_shards, synthesise_split,
-               constant_velocity_predictions
+               evaluate_model, constant_velocity_scenario, constant_velocity_predictions
+    demo       DemoConfig, run_demo
 
 The latency benchmark's parts are the public API of :mod:`sparmodel.bench`. Names are imported
 on first use (PEP 562): ``import sparmodel`` loads neither torch nor numpy. ``sparmodel.train``
@@ -30,23 +31,20 @@ from typing import TYPE_CHECKING
 from womd_io.lazy import export_lazily
 
 if TYPE_CHECKING:
-    from sparmodel.baselines_cv import constant_velocity_scenario
+    from sparmodel.baselines_cv import constant_velocity_predictions, constant_velocity_scenario
     from sparmodel.batch import GraphBatch
     from sparmodel.blocking import BLOCKING_CHOICES, BLOCKING_PRESETS, Blocking
     from sparmodel.checkpoint import load_model
     from sparmodel.config import ModelConfig, TrainConfig
-    from sparmodel.data import SceneBatchSampler, SceneDataset, collate_scenes, make_loader
-    from sparmodel.demo import (
-        constant_velocity_predictions,
-        convert_shards,
+    from sparmodel.data import (
+        SceneBatchSampler,
+        SceneDataset,
+        collate_scenes,
         load_graphs,
-        predict_all,
-        read_parquet_scenarios,
-        run_demo,
-        synthesise_split,
-        train_for_budget,
+        make_loader,
     )
-    from sparmodel.demo_config import BudgetConfig, DemoConfig
+    from sparmodel.demo import run_demo
+    from sparmodel.demo_config import DemoConfig
     from sparmodel.evaluate import (
         evaluate_constant_velocity,
         evaluate_joint_predictions,
@@ -71,7 +69,7 @@ if TYPE_CHECKING:
         top_modes,
     )
     from sparmodel.model import ModelOutput, SparSceneModel, count_parameters
-    from sparmodel.predict import predict_graphs
+    from sparmodel.predict import predict_all, predict_graphs
     from sparmodel.predictions import (
         STEPS_10HZ,
         Predictions,
@@ -80,24 +78,31 @@ if TYPE_CHECKING:
         write_predictions,
     )
     from sparmodel.submission import SubmissionHeader, read_submission, write_submission
-    from sparmodel.train import TrainResult, make_optimizer, train, train_step
+    from sparmodel.train import (
+        Schedule,
+        StepRecord,
+        TrainHistory,
+        TrainResult,
+        make_optimizer,
+        train,
+        train_step,
+    )
 
 #: public name -> defining module
 _EXPORTS = {
-    "constant_velocity_scenario": "sparmodel.baselines_cv",
+    **dict.fromkeys(
+        ("constant_velocity_predictions", "constant_velocity_scenario"), "sparmodel.baselines_cv"
+    ),
     "GraphBatch": "sparmodel.batch",
     **dict.fromkeys(("BLOCKING_CHOICES", "BLOCKING_PRESETS", "Blocking"), "sparmodel.blocking"),
     "load_model": "sparmodel.checkpoint",
     **dict.fromkeys(("ModelConfig", "TrainConfig"), "sparmodel.config"),
     **dict.fromkeys(
-        ("SceneBatchSampler", "SceneDataset", "collate_scenes", "make_loader"), "sparmodel.data"
+        ("SceneBatchSampler", "SceneDataset", "collate_scenes", "load_graphs", "make_loader"),
+        "sparmodel.data",
     ),
-    **dict.fromkeys(
-        ("constant_velocity_predictions", "convert_shards", "load_graphs", "predict_all",
-         "read_parquet_scenarios", "run_demo", "synthesise_split", "train_for_budget"),
-        "sparmodel.demo",
-    ),
-    **dict.fromkeys(("BudgetConfig", "DemoConfig"), "sparmodel.demo_config"),
+    "run_demo": "sparmodel.demo",
+    "DemoConfig": "sparmodel.demo_config",
     **dict.fromkeys(
         ("evaluate_constant_velocity", "evaluate_joint_predictions", "evaluate_model",
          "evaluate_predictions"),
@@ -115,7 +120,7 @@ _EXPORTS = {
         "sparmodel.metrics",
     ),
     **dict.fromkeys(("ModelOutput", "SparSceneModel", "count_parameters"), "sparmodel.model"),
-    "predict_graphs": "sparmodel.predict",
+    **dict.fromkeys(("predict_all", "predict_graphs"), "sparmodel.predict"),
     **dict.fromkeys(
         ("STEPS_10HZ", "Predictions", "predictions_from_graph", "read_predictions",
          "write_predictions"),
@@ -124,7 +129,11 @@ _EXPORTS = {
     **dict.fromkeys(
         ("SubmissionHeader", "read_submission", "write_submission"), "sparmodel.submission"
     ),
-    **dict.fromkeys(("TrainResult", "make_optimizer", "train", "train_step"), "sparmodel.train"),
+    **dict.fromkeys(
+        ("Schedule", "StepRecord", "TrainHistory", "TrainResult", "make_optimizer", "train",
+         "train_step"),
+        "sparmodel.train",
+    ),
 }  # fmt: skip
 
 export_lazily(__name__, _EXPORTS)
@@ -135,7 +144,6 @@ __all__ = [
     "EVAL_TYPES",
     "STEPS_10HZ",
     "Blocking",
-    "BudgetConfig",
     "DemoConfig",
     "GraphBatch",
     "GroundTruth",
@@ -151,6 +159,9 @@ __all__ = [
     "SparSceneModel",
     "SubmissionHeader",
     "TrainConfig",
+    "Schedule",
+    "StepRecord",
+    "TrainHistory",
     "TrainResult",
     "TrajectoryType",
     "aggregate",
@@ -158,7 +169,6 @@ __all__ = [
     "compute_motion_metrics",
     "constant_velocity_predictions",
     "constant_velocity_scenario",
-    "convert_shards",
     "count_parameters",
     "evaluate_constant_velocity",
     "evaluate_joint_predictions",
@@ -178,14 +188,11 @@ __all__ = [
     "predict_all",
     "predict_graphs",
     "predictions_from_graph",
-    "read_parquet_scenarios",
     "read_predictions",
     "read_submission",
     "run_onnx",
     "run_demo",
-    "synthesise_split",
     "train",
-    "train_for_budget",
     "top_modes",
     "train_step",
     "trajectory_loss",

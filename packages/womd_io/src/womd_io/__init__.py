@@ -75,6 +75,7 @@ if TYPE_CHECKING:
         probe_ego_path,
         probe_oracle,
         write_synthetic_shards,
+        write_synthetic_split,
     )
     from womd_io.tfrecord import Record, RecordError, iter_records, write_records
 
@@ -105,7 +106,7 @@ _LAZY = {
         ("ProbeConfig", "ProbeFamily", "ProbeScene", "SynthConfig", "SyntheticScene",
          "generate_probe", "generate_scenario", "generate_scene", "points_along",
          "probe_ego_path", "probe_oracle",
-         "write_synthetic_shards"),
+         "write_synthetic_shards", "write_synthetic_split"),
         "womd_io.synthetic",
     ),
     **dict.fromkeys(("Record", "RecordError", "iter_records", "write_records"), "womd_io.tfrecord"),
@@ -194,4 +195,5 @@ __all__ = [
     "verify_dataset",
     "write_records",
     "write_synthetic_shards",
+    "write_synthetic_split",
 ]

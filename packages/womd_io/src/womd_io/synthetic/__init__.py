@@ -21,7 +21,7 @@ from .probes import (
     probe_oracle,
 )
 from .scene import AgentKind, SceneTruth, SyntheticScene, generate_scenario, generate_scene
-from .shards import write_synthetic_shards
+from .shards import write_synthetic_shards, write_synthetic_split
 
 __all__ = [
     "ProbeConfig",
@@ -38,4 +38,5 @@ __all__ = [
     "generate_scenario",
     "generate_scene",
     "write_synthetic_shards",
+    "write_synthetic_split",
 ]
