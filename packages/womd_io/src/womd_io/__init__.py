@@ -27,10 +27,9 @@ schema, ``scenario_pb2``/``map_pb2``).
 
 from __future__ import annotations
 
-import importlib
-import sys
-import types
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from womd_io.lazy import export_lazily
 
 if TYPE_CHECKING:
     from womd_io.atomic import atomic_path, atomic_write_bytes, atomic_write_text
@@ -113,31 +112,7 @@ _LAZY = {
 }  # fmt: skip
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'womd_io' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_LAZY})
-
-
-class _Package(types.ModuleType):
-    """``womd_io.convert`` stays the function even after the submodule of the same name is
-    imported (the import system binds a loaded submodule on its package), as it was when this
-    package imported everything eagerly."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if name == "convert" and isinstance(value, types.ModuleType):
-            value = value.convert
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package
+export_lazily(__name__, _LAZY)
 
 
 __all__ = [
