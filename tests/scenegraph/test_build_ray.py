@@ -13,13 +13,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from proc_helpers import processes_naming, wait_for
+from proc_helpers import processes_naming, still_alive, wait_for
 from scenegraph.cache import CacheError, build_cache, open_cache
 from scenegraph.cache_build import BuildJob
 from scenegraph.cache_build import build_job as real_build_job
 from sg_build import BUILD_CFG, tree
 from womd_io.engine import EngineError, import_ray
 from womd_io.errors import ExitCode, InputError, run_cli
+from womd_io.integrity import temp_owner
 
 pytestmark = pytest.mark.slow
 pytest.importorskip("ray", reason="Ray is in the dev group; install it with uv sync")
@@ -35,7 +36,9 @@ def local_ray() -> Iterator[Any]:
     assert processes_naming(session), "the Ray session's processes should be visible"
     yield ray
     ray.shutdown()
-    assert wait_for(lambda: not processes_naming(session), 20), "Ray processes left"
+    # a generous bound: a killed worker's teardown can lag ray.shutdown on a loaded machine
+    left = not wait_for(lambda: not processes_naming(session), 60)
+    assert not left, f"Ray processes left: {still_alive(processes_naming(session), 0)}"
 
 
 def test_ray_build_gives_the_local_bytes_with_progress(
@@ -101,5 +104,7 @@ def test_worker_dying_beyond_retries_is_one_line_and_a_rerun_completes(
     with pytest.raises(CacheError, match="incomplete, shard shard-00000.arrow"):
         open_cache(out, BUILD_CFG)  # never presented as complete
     monkeypatch.undo()
+    writers = [o.pid for p in out.rglob(".*") if (o := temp_owner(p.name)) is not None]
+    assert not still_alive(writers, timeout=30)  # the lost workers are gone before the rerun
     cache = build_cache(dataset, out, BUILD_CFG)  # the rerun (here in this process)
     assert tree(cache.parent) == tree(local_cache.parent)

@@ -34,7 +34,7 @@ def local_ray() -> Iterator[Any]:
     assert processes_naming(session), "the Ray session's processes should be visible"
     yield ray_mod
     ray_mod.shutdown()
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 60  # a killed worker's teardown can lag ray.shutdown
     while processes_naming(session) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not processes_naming(session), "Ray processes left after shutdown"

@@ -179,3 +179,37 @@ def test_remove_dead_temps_keeps_live_and_young_foreign(tmp_path: Path) -> None:
     removed = remove_dead_temps([tmp_path, tmp_path / "absent"])
     assert sorted(p.name for p in removed) == sorted([gone.name, old.name])
     assert live.exists() and young.exists() and plain.exists()
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_a_writer_in_exit_counts_as_dead(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A killed worker whose exit is still tearing down its memory (task flag PF_EXITING set,
+    not yet a zombie) can write nothing more: its temps are swept. Ray reports the worker lost
+    in that window, and a rerun right after must not keep the dead worker's temp."""
+    import womd_io.integrity as integrity
+    from womd_io.atomic import temp_name
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        host = temp_owner(temp_name("a.parquet") + "z")
+        assert host is not None
+        temp = tmp_path / f".b.parquet.tmp-{host.host}-{child.pid}-q.tmp"
+        temp.write_bytes(b"x")
+        assert remove_dead_temps([tmp_path]) == [] and temp.exists()  # running: kept
+        real = Path(f"/proc/{child.pid}/stat").read_text()
+        head, tail = real.rsplit(")", 1)
+        fields = tail.split()
+        fields[6] = str(int(fields[6]) | 0x4)  # as /proc shows a task inside exit()
+        exiting = f"{head}) {' '.join(fields)}\n"
+        read_text = Path.read_text
+
+        def fake(self: Path, *a: object, **k: object) -> str:
+            if str(self) == f"/proc/{child.pid}/stat":
+                return exiting
+            return read_text(self, *a, **k)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(integrity.Path, "read_text", fake)
+        assert remove_dead_temps([tmp_path]) == [temp] and not temp.exists()
+    finally:
+        child.kill()
+        child.wait()

@@ -224,13 +224,21 @@ def _pid_alive(pid: int) -> bool:
     return not _is_zombie(pid)
 
 
+_PF_EXITING = 0x4  # Linux task flag: the process is in exit() and can write nothing more
+
+
 def _is_zombie(pid: int) -> bool:
-    """A process that exited but was not reaped yet (Linux ``/proc``; elsewhere: no)."""
+    """A process that exited but was not reaped yet, or is exiting (killed, its memory still
+    being torn down: a parent such as Ray's raylet already sees its sockets closed); Linux
+    ``/proc``, elsewhere: no."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return False
-    return stat.rsplit(")", 1)[-1].split()[:1] in (["Z"], ["X"])
+    fields = stat.rsplit(")", 1)[-1].split()  # state, ppid, pgrp, session, tty, tpgid, flags
+    if fields[:1] in (["Z"], ["X"]):
+        return True
+    return len(fields) > 6 and fields[6].isdigit() and bool(int(fields[6]) & _PF_EXITING)
 
 
 def _is_dead(path: Path, owner: TempOwner, max_age_s: float, now: float) -> bool:
