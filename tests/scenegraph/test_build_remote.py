@@ -4,8 +4,6 @@ deleted while the build runs. The cache shards must have the bytes of a local bu
 
 from __future__ import annotations
 
-import collections
-import functools
 import http.server
 import importlib
 import importlib.util
@@ -19,6 +17,8 @@ from typing import Any
 
 import fsspec
 import pytest
+from http_helpers import CountingHandler as _CountingHandler
+from http_helpers import serve_folder
 from scenegraph.cache import CacheError, build_cache, open_cache
 from scenegraph.verify import verify_caches
 from sg_build import BUILD_CFG, arrow_bytes
@@ -107,26 +107,11 @@ def test_file_urls_take_the_local_path(dataset: Path, local_cache: Path, tmp_pat
     assert verify_caches(f"file://{tmp_path}/graphs").ok
 
 
-class _CountingHandler(http.server.SimpleHTTPRequestHandler):
-    gets: collections.Counter[str] = collections.Counter()
-
-    def do_GET(self) -> None:
-        self.gets[self.path] += 1
-        super().do_GET()
-
-    def log_message(self, *args: object) -> None:
-        pass
-
-
 @pytest.fixture(scope="module")
 def http_root(dataset: Path) -> Iterator[str]:
     """An HTTP server on 127.0.0.1 serving the dataset's folder (no range requests)."""
-    handler = functools.partial(_CountingHandler, directory=str(dataset.parent))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    yield f"http://127.0.0.1:{server.server_address[1]}"
-    server.shutdown()
-    server.server_close()
+    with serve_folder(dataset.parent) as url:
+        yield url
 
 
 def test_http_source_streams_each_file_once(

@@ -4,14 +4,11 @@ job arrays (``--shard-index/--num-shards``): the same bytes as local paths, one-
 from __future__ import annotations
 
 import collections
-import functools
-import http.server
 import importlib
 import importlib.util
 import json
 import socket
 import sys
-import threading
 import uuid
 import warnings
 from collections.abc import Iterator
@@ -20,6 +17,8 @@ from typing import Any
 
 import fsspec
 import pytest
+from http_helpers import CountingHandler as _CountingHandler
+from http_helpers import serve_folder
 from typer.testing import CliRunner
 from womd_helpers import assert_scenarios_equal
 from womd_io import convert, read_scenarios, read_tfrecord_scenarios
@@ -156,27 +155,11 @@ def test_file_urls_take_the_local_path(tmp_path: Path, local_shards: Path, local
     assert len(list(read_scenarios(f"file://{tmp_path}/pq"))) == 4
 
 
-class _CountingHandler(http.server.SimpleHTTPRequestHandler):
-    gets: collections.Counter[str] = collections.Counter()
-
-    def do_GET(self) -> None:
-        self.gets[self.path] += 1
-        super().do_GET()
-
-    def log_message(self, *args: object) -> None:
-        pass
-
-
 @pytest.fixture(scope="module")
 def http_root(local_shards: Path) -> Iterator[str]:
     """An HTTP server on 127.0.0.1 serving the shards (no range requests)."""
-    handler = functools.partial(_CountingHandler, directory=str(local_shards))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield f"http://127.0.0.1:{server.server_address[1]}"
-    server.shutdown()
-    server.server_close()
+    with serve_folder(local_shards) as url:
+        yield url
 
 
 def test_http_sources_streamed_once(
