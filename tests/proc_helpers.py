@@ -4,9 +4,12 @@ files a run leaves behind."""
 
 from __future__ import annotations
 
+import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 
 def wait_for(cond: Callable[[], object], timeout: float = 120.0) -> bool:
@@ -86,3 +89,25 @@ def tree_bytes(root: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
     }
+
+
+@contextmanager
+def local_ray_session(test_module: str) -> Iterator[Any]:
+    """A local Ray (2 CPUs) for one test module, whose functions its workers receive by value
+    (they cannot import the test module); on exit, every process of the session is gone."""
+    from womd_io import import_ray
+
+    ray = import_ray()
+    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False)
+    ray.cloudpickle.register_pickle_by_value(sys.modules[test_module])
+    session = Path(ray._private.worker.global_worker.node.get_session_dir_path()).name
+    assert processes_naming(session), "the Ray session's processes should be visible"
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+    # a generous bound: a killed worker's teardown can lag ray.shutdown on a loaded machine
+    left = not wait_for(lambda: not processes_naming(session), 60)
+    assert not left, (
+        f"Ray processes left after shutdown: {still_alive(processes_naming(session), 0)}"
+    )

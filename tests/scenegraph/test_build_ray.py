@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from proc_helpers import processes_naming, still_alive, wait_for
+from proc_helpers import local_ray_session, still_alive
 from scenegraph.cache import CacheError, build_cache, open_cache
 from scenegraph.cache_build import BuildJob
 from scenegraph.cache_build import build_job as real_build_job
 from sg_build import BUILD_CFG, tree
-from womd_io.engine import EngineError, import_ray
+from womd_io.engine import EngineError
 from womd_io.errors import ExitCode, InputError, run_cli
 from womd_io.integrity import temp_owner
 
@@ -28,17 +28,8 @@ pytest.importorskip("ray", reason="Ray is in the dev group; install it with uv s
 
 @pytest.fixture(scope="module")
 def local_ray() -> Iterator[Any]:
-    ray = import_ray()
-    ray.init(num_cpus=2, include_dashboard=False, configure_logging=False)
-    # the killing job function lives in this test module, which Ray's workers cannot import
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    session = Path(ray._private.worker.global_worker.node.get_session_dir_path()).name
-    assert processes_naming(session), "the Ray session's processes should be visible"
-    yield ray
-    ray.shutdown()
-    # a generous bound: a killed worker's teardown can lag ray.shutdown on a loaded machine
-    left = not wait_for(lambda: not processes_naming(session), 60)
-    assert not left, f"Ray processes left: {still_alive(processes_naming(session), 0)}"
+    with local_ray_session(__name__) as ray_mod:
+        yield ray_mod
 
 
 def test_ray_build_gives_the_local_bytes_with_progress(

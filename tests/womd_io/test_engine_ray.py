@@ -6,17 +6,15 @@ from __future__ import annotations
 
 import os
 import signal
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from proc_helpers import processes_naming, tree_bytes
+from proc_helpers import local_ray_session, tree_bytes
 from womd_io import convert
 from womd_io.convert import ShardJob, ShardResult, convert_job
-from womd_io.engine import Engine, EngineKind, import_ray, run
+from womd_io.engine import Engine, EngineKind, run
 from womd_io.tfrecord import write_records
 
 pytestmark = pytest.mark.slow
@@ -26,18 +24,8 @@ NAMES = [f"training.tfrecord-0000{i}-of-00004" for i in range(4)]
 
 @pytest.fixture(scope="module")
 def local_ray() -> Iterator[Any]:
-    ray_mod = import_ray()
-    ray_mod.init(num_cpus=2, include_dashboard=False, configure_logging=False)
-    # the kill test's task function lives in this test module, which workers cannot import
-    ray_mod.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    session = Path(ray_mod._private.worker.global_worker.node.get_session_dir_path()).name
-    assert processes_naming(session), "the Ray session's processes should be visible"
-    yield ray_mod
-    ray_mod.shutdown()
-    deadline = time.monotonic() + 60  # a killed worker's teardown can lag ray.shutdown
-    while processes_naming(session) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not processes_naming(session), "Ray processes left after shutdown"
+    with local_ray_session(__name__) as ray_mod:
+        yield ray_mod
 
 
 @pytest.fixture(scope="module")
