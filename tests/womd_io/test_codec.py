@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import struct
 from collections import Counter
 from dataclasses import replace
 
@@ -10,7 +9,16 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from womd_helpers import assert_features_equal, assert_scenarios_equal
+from womd_helpers import (
+    assert_features_equal,
+    assert_scenarios_equal,
+    f32,
+    f64,
+    ld,
+    point,
+    varint,
+    vint,
+)
 from womd_io import codec
 from womd_io.codec import (
     FULL_PRESENCE,
@@ -174,43 +182,6 @@ def test_track_state_count_mismatch_is_an_error() -> None:
 
 
 # ---------------------------------------------------------------------------- hand-made wire
-
-
-def varint(n: int) -> bytes:
-    n &= (1 << 64) - 1
-    out = bytearray()
-    while True:
-        b = n & 0x7F
-        n >>= 7
-        if n:
-            out.append(b | 0x80)
-        else:
-            out.append(b)
-            return bytes(out)
-
-
-def key(f: int, wt: int) -> bytes:
-    return varint((f << 3) | wt)
-
-
-def f64(f: int, v: float) -> bytes:
-    return key(f, 1) + struct.pack("<d", v)
-
-
-def f32(f: int, v: float) -> bytes:
-    return key(f, 5) + struct.pack("<f", v)
-
-
-def vint(f: int, v: int) -> bytes:
-    return key(f, 0) + varint(v)
-
-
-def ld(f: int, body: bytes) -> bytes:
-    return key(f, 2) + varint(len(body)) + body
-
-
-def point(x: float, y: float, z: float | None = None) -> bytes:
-    return f64(1, x) + f64(2, y) + (b"" if z is None else f64(3, z))
 
 
 def test_non_canonical_wire_falls_back_or_matches() -> None:
@@ -429,74 +400,24 @@ def _lane_scene(*lanes: bytes, extra_feats: tuple[bytes, ...] = ()) -> bytes:
     return ld(5, b"s") + f64(1, 0.0) + b"".join(feats) + b"".join(extra_feats)
 
 
-def test_wire_varints_and_packed() -> None:
+def test_wire_packed_varints() -> None:
     from womd_io import wire
 
     vals = [0, 1, 127, 128, 300, 2**31 - 1, 2**40, (1 << 64) - 1, (1 << 64) - 5]
     raw = b"".join(varint(v) for v in vals)
     buf = np.frombuffer(raw + b"\x00" * 4, np.uint8)
-    starts = np.cumsum([0] + [len(varint(v)) for v in vals[:-1]])
-    got, nxt = wire.varints_at(buf, starts, np.full(len(vals), len(raw)))
-    assert got.tolist() == vals and nxt[-1] == len(raw)
-    assert wire.as_int32(got).tolist()[-1] == -5
+    assert wire.as_int32(np.array(vals, np.uint64)).tolist()[-1] == -5
     # packed, in three ranges (one empty)
     pv, pc = wire.packed_varints(buf, np.array([0, 3, 3]), np.array([3, 3, len(raw)]))
     assert pv.tolist() == vals and pc.tolist() == [3, 0, len(vals) - 3]
-    with pytest.raises(wire.Fallback):  # a varint running past its end
-        wire.varints_at(buf, np.array([3]), np.array([4]))
-    with pytest.raises(wire.Fallback):  # 11 continuation bytes
-        wire.varints_at(
-            np.frombuffer(b"\xff" * 11 + b"\x01", np.uint8), np.array([0]), np.array([12])
-        )
     with pytest.raises(wire.Fallback):  # packed range ending inside a varint
         wire.packed_varints(buf, np.array([3]), np.array([4]))
-
-
-def test_byte_regions_match_lockstep_tokenizer() -> None:
-    """Random messages of every wire type (multi-byte varints and lengths included): the byte
-    tables find the same fields as the lockstep tokenizer and as the Python field walk."""
-    from womd_io import wire
-
-    rng = np.random.default_rng(7)
-    msgs = []
-    for _ in range(60):
-        body = b""
-        for _ in range(int(rng.integers(0, 12))):
-            f = int(rng.integers(1, 16))
-            kind = int(rng.integers(0, 4))
-            if kind == 0:
-                body += vint(f, int(rng.choice([0, 5, 200, 2**33, -1])))
-            elif kind == 1:
-                body += f64(f, float(rng.normal()))
-            elif kind == 2:
-                body += f32(f, float(rng.normal()))
-            else:
-                body += ld(
-                    f, bytes(rng.integers(0, 256, int(rng.choice([0, 3, 130, 300])), np.uint8))
-                )
-        msgs.append(body)
-    raw = b"".join(ld(1, m) for m in msgs) + b"\x00" * 8
-    buf = np.frombuffer(raw, np.uint8)
-    top = codec._fields(raw, 0, len(raw) - 8)
-    starts = np.array([a for _f, _w, a, _z in top])
-    ends = np.array([z for _f, _w, _a, z in top])
-    ref = wire.tokenize(buf, starts, ends)[0]
-    got, pos = wire.ByteRegions(buf, starts, ends).fields(np.arange(len(msgs)), starts, ends)
-    assert np.array_equal(pos, ends)
-    for name in ("msg", "fnum", "wt", "start", "end", "value"):
-        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
-    py = [(i, f, w) for i, (a, z) in enumerate(zip(starts, ends, strict=True))
-          for f, w, _a, _v in codec._fields(raw, int(a), int(z))]  # fmt: skip
-    assert list(zip(got.msg.tolist(), got.fnum.tolist(), got.wt.tolist(), strict=True)) == py
-    # a message whose last field runs past its end is refused
-    with pytest.raises(wire.Fallback):
-        wire.ByteRegions(buf, starts, ends).fields(np.arange(len(msgs)), starts, ends - 1)
 
 
 def test_lane_tail_variants_fast_and_exact() -> None:
     """Lane sub-messages the serializers may write differently: unpacked and packed lists
     mixed, repeated scalars (last wins), unknown fields, messages over 127 bytes (2-byte
-    lengths), a head longer than the byte window. All taken by the fast path."""
+    lengths), a long head, points interleaved with other fields. All taken by the fast path."""
     seg = lambda a, b, fid, t: vint(1, a) + vint(2, b) + vint(3, fid) + vint(4, t)  # noqa: E731
     nb = lambda fid, k: (  # noqa: E731
         vint(1, fid) + vint(2, 0) + vint(3, 300) + vint(4, 1) + vint(5, 2**20)
@@ -514,6 +435,8 @@ def test_lane_tail_variants_fast_and_exact() -> None:
         # no head at all, interpolating written as 2 (any non-zero is true)
         pts + vint(3, 2),
         b"",  # empty lane
+        # points interleaved with another field (upb appends them in wire order)
+        ld(8, point(1, 2, 3)) + vint(2, 1) + ld(8, point(4, 5, 6)),
     ]  # fmt: skip
     payload = _lane_scene(*lanes)
     codec._fast_decode(payload)  # no fallback
@@ -525,6 +448,7 @@ def test_lane_tail_variants_fast_and_exact() -> None:
     assert f0.right_boundaries == (BoundarySegment(1, 5, 3, 8),)
     assert fast.map_features[1].exit_lanes == (3,) and fast.map_features[2].interpolating
     assert fast.map_features[3].points.shape == (0, 3)
+    assert fast.map_features[4].points.tolist() == [[1, 2, 3], [4, 5, 6]]
 
 
 @pytest.mark.parametrize(
@@ -535,7 +459,6 @@ def test_lane_tail_variants_fast_and_exact() -> None:
         ld(8, point(1, 2, 3)) + f64(9, 1.0),  # entry lanes with a wrong wire type
         ld(8, point(1, 2, 3)) + ld(11, f32(2, 1.0)),  # neighbour index with a wrong wire type
         ld(8, point(1, 2, 3)) + ld(9, b"\x80"),  # packed list ending inside a varint
-        ld(8, point(1, 2, 3)) + vint(2, 1) + ld(8, point(4, 5, 6)),  # points interleaved
     ],
 )
 def test_lane_variants_outside_the_fast_path_fall_back(lane: bytes) -> None:

@@ -1,7 +1,8 @@
-"""Comparison helpers of the womd_io tests (imported as ``womd_helpers``)."""
+"""Comparison helpers and protobuf wire builders of the womd_io tests (imported as ``womd_helpers``)."""
 
 from __future__ import annotations
 
+import struct
 from dataclasses import fields
 
 import numpy as np
@@ -45,3 +46,44 @@ def assert_features_equal(a: MapFeature, b: MapFeature) -> None:
             np.testing.assert_array_equal(u, v, err_msg=f"feature {a.id} points")
         else:
             assert u == v, f"feature {a.id} {g.name}: {u!r} != {v!r}"
+
+
+# ---------------------------------------------------------------------------- hand-made wire
+# protobuf wire format builders (https://protobuf.dev/programming-guides/encoding/)
+
+
+def varint(n: int) -> bytes:
+    n &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def key(f: int, wt: int) -> bytes:
+    return varint((f << 3) | wt)
+
+
+def f64(f: int, v: float) -> bytes:
+    return key(f, 1) + struct.pack("<d", v)
+
+
+def f32(f: int, v: float) -> bytes:
+    return key(f, 5) + struct.pack("<f", v)
+
+
+def vint(f: int, v: int) -> bytes:
+    return key(f, 0) + varint(v)
+
+
+def ld(f: int, body: bytes) -> bytes:
+    return key(f, 2) + varint(len(body)) + body
+
+
+def point(x: float, y: float, z: float | None = None) -> bytes:
+    return f64(1, x) + f64(2, y) + (b"" if z is None else f64(3, z))

@@ -55,7 +55,6 @@ from womd_io.scenario import (
 )
 from womd_io.wire import Fallback as _Fallback
 from womd_io.wire import message_fields as _fields  # noqa: F401 - used by the codec tests
-from womd_io.wire_decode import fast_decode as _fast_decode
 
 __all__ = [
     "DecodeError",
@@ -407,6 +406,14 @@ def _message_extra_fields(msg: scenario_pb2.Scenario) -> bytes:
 # --------------------------------------------------------------------------------------
 # entry points: the fast path, with the reference path as its fallback
 # --------------------------------------------------------------------------------------
+
+
+def _fast_decode(b: bytes) -> tuple[Scenario, MapColumns]:
+    """:func:`womd_io.wire_decode.fast_decode`, imported on first use: it loads the compiled
+    walkers (numba), which readers of Parquet never need."""
+    from womd_io.wire_decode import fast_decode
+
+    return fast_decode(b)
 
 
 # what the fast path may raise on a layout it does not handle (or on truncated bytes)

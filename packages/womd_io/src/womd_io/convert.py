@@ -43,6 +43,8 @@ from typing import Any, Literal
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+# the compiled wire walkers (numba) load with the converter, as part of its start-up
+import womd_io.wire_decode  # noqa: F401
 from womd_io.atomic import atomic_path
 from womd_io.codec import DecodeError, NotAScenarioError, decode_scenario_columns
 from womd_io.engine import Engine, EngineKind, engine_for

@@ -1,20 +1,14 @@
-"""Vectorized reading of the protobuf wire format: many small messages at once.
+"""The protobuf wire format: what the fast decoder shares besides its compiled walkers.
 
-The fast decoder (:mod:`womd_io.wire_decode`, :mod:`womd_io.wire_map`) hands these functions the byte ranges of thousands of
-sub-messages of one serialized scene (lanes, neighbours, boundary segments) and gets back
-numpy arrays, one entry per field, instead of walking the bytes in Python. Every message is
-read field by field in lockstep: iteration ``k`` decodes the ``k``-th field of every message
-that still has one, so the number of numpy steps is the largest field count of a message, not
-the number of fields.
+:class:`Tokens` (the fields of many messages as columns, what the walkers of
+:mod:`womd_io.wire_jit` emit), :func:`unaligned` / :func:`gather` (fixed-width values at any
+byte offset), :func:`packed_varints` (packed lists of many fields at once, in numpy), and
+the scalar readers (:func:`read_varint`, :func:`message_fields`, :func:`field_spans`, ...),
+which walk one message in Python: for the few fields of a scene read one by one and for
+the checks made on the top-level bytes alone.
 
-Anything these readers do not handle exactly as upb does (field number 0, group or reserved
-wire types, a varint longer than 10 bytes or one whose 10th byte carries bits beyond 64, a
-length running past its message) raises :class:`Fallback`; the decoder then takes the
-generic upb path for the whole scene, so results stay identical.
-
-The scalar readers at the end (:func:`read_varint`, :func:`message_fields`,
-:func:`field_spans`, ...) walk one message in Python: for the top-level fields of a scene and
-the rare layouts the vectorized readers leave aside.
+Anything the fast decoder does not read exactly as upb does raises :class:`Fallback`; the
+decoder then takes the generic upb path for the whole scene, so results stay identical.
 
 Wire format: https://protobuf.dev/programming-guides/encoding/
 """
@@ -32,11 +26,10 @@ __all__ = [
     "WT_LEN",
     "WT_I32",
     "Tokens",
-    "varints_at",
-    "tokenize",
+    "unaligned",
+    "gather",
     "packed_varints",
     "as_int32",
-    "ByteRegions",
     "read_varint",
     "message_fields",
     "field_spans",
@@ -53,35 +46,25 @@ class Fallback(Exception):
     """The fast path met something outside its assumptions; use the generic path."""
 
 
-def varints_at(buf: np.ndarray, pos: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Decode the varints starting at byte offsets ``pos`` (``[K]`` int64), each of which must
-    end by ``end`` (``[K]``). Returns (values ``[K]`` uint64, next offsets ``[K]`` int64)."""
-    last = buf.shape[0] - 1
-    first = buf[np.minimum(pos, last)]
-    if not (first & 0x80).any():  # the usual case: one byte each
-        nxt = pos + 1
-        if (nxt > end).any():
-            raise Fallback("varint runs past its message")
-        return first.astype(np.uint64), nxt
-    val = (first & 0x7F).astype(np.uint64)
-    size = np.ones(pos.shape[0], np.int64)
-    cont = first >= 0x80
-    for j in range(1, 10):
-        idx = np.flatnonzero(cont)
-        if not idx.size:
-            break
-        byte = buf[np.minimum(pos[idx] + j, last)]
-        if j == 9 and (byte > 1).any():
-            raise Fallback("varint with bits beyond 64")
-        val[idx] |= (byte.astype(np.uint64) & _U64_7F) << np.uint64(7 * j)
-        size[idx] += 1
-        cont[idx] = byte >= 0x80
-    if cont.any():
-        raise Fallback("varint longer than 10 bytes")
-    nxt = pos + size
-    if (nxt > end).any():
-        raise Fallback("varint runs past its message")
-    return val, nxt
+def unaligned(buf: np.ndarray, dtype: str) -> np.ndarray:
+    """A view of ``buf`` as ``dtype`` values starting at every byte (stride 1, unaligned), so
+    that ``view[offsets]`` gathers fixed-width values at arbitrary byte offsets."""
+    dt = np.dtype(dtype)
+    n = max(buf.shape[0] - dt.itemsize + 1, 0)
+    return np.ndarray(shape=(n,), dtype=dt, buffer=buf, offset=0, strides=(1,))
+
+
+def gather(buf: np.ndarray, off: np.ndarray, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    """Values of a fixed-width little-endian field at byte offsets ``off`` (-1: absent -> 0)."""
+    view = unaligned(buf, dtype)
+    native = np.dtype(dtype).newbyteorder("=")
+    m = off >= 0
+    if m.all():
+        out = view[off].astype(native, copy=False)
+    else:
+        out = np.zeros(off.shape[0], native)
+        out[m] = view[off[m]]
+    return out.reshape(shape)
 
 
 def as_int32(v: np.ndarray) -> np.ndarray:
@@ -114,74 +97,6 @@ class Tokens:
             self.end[mask],
             self.value[mask],
         )
-
-
-def _empty_tokens() -> Tokens:
-    z = np.zeros(0, np.int64)
-    return Tokens(z, z, z, z, z, np.zeros(0, np.uint64))
-
-
-def tokenize(
-    buf: np.ndarray,
-    starts: np.ndarray,
-    ends: np.ndarray,
-    stop_tag: np.ndarray | None = None,
-) -> tuple[Tokens, np.ndarray]:
-    """All fields of the messages ``buf[starts[m]:ends[m]]``, read in lockstep.
-
-    With ``stop_tag`` (``[M]`` one-byte tags) message ``m`` stops before its first field whose
-    first key byte is ``stop_tag[m]``. Returns the tokens and ``[M]`` stop offsets (``ends``
-    without ``stop_tag``).
-    """
-    pos = starts.astype(np.int64).copy()
-    ends = ends.astype(np.int64)
-    act = np.flatnonzero(pos < ends)
-    if stop_tag is not None:
-        act = act[buf[pos[act]] != stop_tag[act]]
-    parts: list[tuple[np.ndarray, ...]] = []
-    for _ in range(1 << 20):
-        if not act.size:
-            break
-        p, e = pos[act], ends[act]
-        key, q = varints_at(buf, p, e)
-        key = key.astype(np.int64)
-        fnum, wt = key >> 3, key & 7
-        if (fnum == 0).any():
-            raise Fallback("field number 0")
-        a = q
-        z = q.copy()
-        val = np.zeros(act.shape[0], np.uint64)
-        for w, width in ((WT_I64, 8), (WT_I32, 4)):
-            m = wt == w
-            z[m] += width
-        m = np.flatnonzero(wt == WT_VARINT)
-        if m.size:
-            val[m], z[m] = varints_at(buf, q[m], e[m])
-        m = np.flatnonzero(wt == WT_LEN)
-        if m.size:
-            ln, a_len = varints_at(buf, q[m], e[m])
-            if (ln >= np.uint64(1 << 31)).any():
-                raise Fallback("length field too long")
-            a = a.copy()
-            a[m] = a_len
-            z[m] = a_len + ln.astype(np.int64)
-        if not np.isin(wt, (WT_VARINT, WT_I64, WT_LEN, WT_I32)).all():
-            raise Fallback("group or reserved wire type")
-        if (z > e).any():
-            raise Fallback("field runs past its message")
-        parts.append((act, fnum, wt, a, z, val))
-        pos[act] = z
-        act = act[z < e]
-        if stop_tag is not None and act.size:
-            act = act[buf[pos[act]] != stop_tag[act]]
-    else:  # pragma: no cover - 2**20 fields in one message
-        raise Fallback("too many fields")
-    if not parts:
-        return _empty_tokens(), pos
-    cols = [np.concatenate(c) for c in zip(*parts, strict=True)]
-    order = np.lexsort((cols[3], cols[0]))
-    msg, fnum, wt, a, z, val = (c[order] for c in cols)
-    return Tokens(msg, fnum, wt, a, z, val), pos
 
 
 def packed_varints(
@@ -220,119 +135,6 @@ def packed_varints(
     vals = np.bitwise_or.reduceat(parts, begins)
     counts = np.bincount(rng[ends_at], minlength=r).astype(np.int64)
     return vals, counts
-
-
-_BIG = np.int64(1 << 40)  # size of a field the byte tables cannot read: runs past any message
-# per one-byte key: fixed size (I64 9, I32 5, else 0; _BIG for keys we do not read: field
-# number 0, groups, reserved wire types, a first key byte >= 0x80), varint?, length-delimited?
-_KEY_FIXED = np.full(256, _BIG, np.int64)
-_KEY_VARINT = np.zeros(256, np.int64)
-_KEY_LEN = np.zeros(256, np.int64)
-for _key in range(8, 128):
-    _wt = _key & 7
-    if _wt in (WT_I64, WT_I32):
-        _KEY_FIXED[_key] = 9 if _wt == WT_I64 else 5
-    elif _wt in (WT_VARINT, WT_LEN):
-        _KEY_FIXED[_key] = 0
-        (_KEY_VARINT if _wt == WT_VARINT else _KEY_LEN)[_key] = 1
-
-
-class ByteRegions:
-    """Field sizes at every byte of some byte ranges of a buffer, so that the fields of many
-    messages inside those ranges are found by following ``start + size`` chains (a few numpy
-    steps per field of the longest message, whatever the number of messages).
-
-    ``size[i]`` is the size of the field that would start at byte ``i``, read as a one-byte
-    key and its value (a varint of any length, 8 or 4 bytes, or a length of up to 3 bytes and
-    the payload); unreadable keys get a size that runs past every message (fallback). Ranges
-    must be disjoint and in increasing order.
-    """
-
-    def __init__(self, buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> None:
-        lens = np.maximum(ends - starts, 0).astype(np.int64)
-        base = np.cumsum(lens) - lens
-        total = int(lens.sum())
-        self.buf = buf
-        self.shift = base - starts  # local index = global offset + shift[range]
-        pos = np.arange(total, dtype=np.int64) - np.repeat(self.shift, lens)
-        last = buf.shape[0] - 1
-        if total and int(pos[-1]) + 3 <= last:  # ranges ascend: no byte read past the end
-            b = [buf[pos + j].astype(np.int64) for j in range(4)]
-        else:
-            b = [buf[np.minimum(pos + j, last)].astype(np.int64) for j in range(4)]
-        self.key = b[0]
-        self.pos = pos
-        # global offset just past the varint starting one byte after each position
-        term = np.where(b[0] < 0x80, np.arange(total, dtype=np.int64), total)
-        nxt = np.minimum.accumulate(term[::-1])[::-1]  # next terminator at or after i
-        nxt1 = np.append(nxt[1:], total)[:total]
-        glob = np.append(pos, _BIG)  # global offset of a local index (total: none)
-        self.vend = glob[nxt1] + 1
-        n = self.vend - pos - 1  # bytes of that varint
-        length = (b[1] & 0x7F) + ((b[2] & 0x7F) << 7) * (n >= 2) + ((b[3] & 0x7F) << 14) * (n >= 3)
-        length = np.where(n <= 3, length, _BIG)
-        self.length = length
-        k = self.key
-        self.size = (
-            _KEY_FIXED[k] + _KEY_VARINT[k] * (self.vend - pos) + _KEY_LEN[k] * (1 + n + length)
-        )
-
-    def fields(
-        self,
-        region: np.ndarray,
-        starts: np.ndarray,
-        ends: np.ndarray,
-        stop_tag: np.ndarray | None = None,
-        decode_ends: np.ndarray | None = None,
-    ) -> tuple[Tokens, np.ndarray]:
-        """Like :func:`tokenize` for messages ``[starts[m], ends[m])`` lying in range
-        ``region[m]``. Returns the tokens and the ``[M]`` stop offsets.
-
-        With ``stop_tag``, a field that runs past ``ends`` is not an error: its message's stop
-        offset is then beyond ``ends`` (the caller decides), and varint values are read up
-        to ``decode_ends`` (default ``ends``)."""
-        pos = starts.astype(np.int64).copy()
-        sh = self.shift[region]
-        act = np.flatnonzero(pos < ends)
-        if stop_tag is not None:
-            act = act[self.key[pos[act] + sh[act]] != stop_tag[act]]
-        msgs: list[np.ndarray] = []
-        locs: list[np.ndarray] = []
-        while act.size:
-            loc = pos[act] + sh[act]
-            msgs.append(act)
-            locs.append(loc)
-            z = pos[act] + self.size[loc]
-            pos[act] = z
-            act = act[z < ends[act]]
-            if stop_tag is not None and act.size:
-                act = act[self.key[pos[act] + sh[act]] != stop_tag[act]]
-        if stop_tag is None and not np.array_equal(pos, np.maximum(ends, starts)):
-            raise Fallback("field runs past its message")
-        if not msgs:
-            return _empty_tokens(), pos
-        msg = np.concatenate(msgs)
-        loc = np.concatenate(locs)
-        if len(msgs) > 1:
-            order = np.lexsort((loc, msg))
-            msg, loc = msg[order], loc[order]
-        return self._decode(msg, loc, (ends if decode_ends is None else decode_ends)[msg]), pos
-
-    def _decode(self, msg: np.ndarray, loc: np.ndarray, end: np.ndarray) -> Tokens:
-        key = self.key[loc]
-        wt = key & 7
-        start = self.pos[loc] + 1
-        stop = start.copy()
-        stop[wt == WT_I64] += 8
-        stop[wt == WT_I32] += 4
-        value = np.zeros(loc.shape[0], np.uint64)
-        v = np.flatnonzero(wt == WT_VARINT)
-        if v.size:
-            value[v], stop[v] = varints_at(self.buf, start[v], end[v])
-        m = np.flatnonzero(wt == WT_LEN)
-        start[m] = self.vend[loc[m]]
-        stop[m] = start[m] + self.length[loc[m]]
-        return Tokens(msg, key >> 3, wt, start, stop, value)
 
 
 # --------------------------------------------------------------------------------------

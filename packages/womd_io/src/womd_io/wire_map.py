@@ -1,11 +1,11 @@
 """The map features of a serialized scene, decoded at once into :class:`MapColumns`.
 
-Part of the fast wire decoder (:mod:`womd_io.wire_decode`): the header of every
-``MapFeature`` (id, one-of member), the fields before its points, the points themselves (runs
-of equal records, :mod:`womd_io.wire_records`), the fields after them, and the neighbours
-and boundary segments of all lanes, each read with a few numpy steps over all features
-(:class:`womd_io.wire.ByteRegions`), never one Python object per feature. A layout outside
-these assumptions raises :class:`womd_io.wire.Fallback`.
+Part of the fast wire decoder (:mod:`womd_io.wire_decode`): the compiled walker
+:func:`womd_io.wire_jit.map_features` reads every ``MapFeature`` (id, one-of member, points)
+and emits the member's other fields as tokens; the columns (speed limits, types, lane lists,
+neighbours and boundary segments) are gathered from the tokens with a few numpy steps over
+all features, never one Python object per feature. A layout outside these assumptions
+raises :class:`womd_io.wire.Fallback`.
 
 Field numbers: ``womd_io/proto/map.proto`` (``waymo_open_dataset/protos/map.proto``).
 """
@@ -14,21 +14,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from womd_io import wire
+from womd_io import wire, wire_jit
 from womd_io.columns import MapColumns, NeighborColumns, offsets_of
 from womd_io.proto_fields import POINTS_FIELD
 from womd_io.scenario import MapFeatureKind
-from womd_io.wire import WT_I64, WT_LEN, WT_VARINT, Fallback, message_fields, signed
-from womd_io.wire_records import decode_points, scan_runs, unaligned
+from womd_io.wire import WT_I64, WT_LEN, WT_VARINT, Fallback, unaligned
 
 __all__ = ["decode_features"]
 
 _KIND_BY_FIELD = {int(k): k for k in MapFeatureKind}
 _LANE, _STOP = int(MapFeatureKind.LANE), int(MapFeatureKind.STOP_SIGN)
-# kind code -> tag byte of its points field (0: not a kind)
-_PTAG = np.zeros(16, np.int64)
+# MapFeature member field number (= kind code) -> field number of its points (0: no member)
+_POINTS_FIELD = np.zeros(16, np.int64)
 for _k, _f in POINTS_FIELD.items():
-    _PTAG[int(_k)] = (_f << 3) | WT_LEN
+    _POINTS_FIELD[int(_k)] = _f
 # LaneCenter field number -> what it holds (map.proto); other field numbers are unknown
 # fields, which upb keeps aside and the generic path ignores, so the fast path ignores them
 _LANE_FIELDS = {1: "speed", 2: "lane_type", 3: "interpolating", 9: "entry", 10: "exit",
@@ -42,71 +41,31 @@ _NEIGHBOR_SPEC = ((1, "i64"), (2, "i32"), (3, "i32"), (4, "i32"), (5, "i32"))
 _BOUNDARY_SPEC = ((1, "i32"), (2, "i32"), (3, "i64"), (4, 8))
 
 
-def _feature_headers(
-    b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(ids, kind codes, sub-message start, end) of every MapFeature, ``[F]`` each.
-
-    The canonical layout (``08 <varint id> <tag of one feature_data member> <varint length>``
-    with the member filling the rest) is read vectorized, other layouts one by one."""
-    nf = len(feats)
-    fa = np.array([a for a, _ in feats], np.int64).reshape(nf)
-    fz = np.array([z for _, z in feats], np.int64).reshape(nf)
+def decode_features(buf: np.ndarray, span: np.ndarray) -> MapColumns:
+    """Map features: ids, kinds, points and the tokens of every other member field by the
+    compiled walker (:func:`womd_io.wire_jit.map_features`), then each column gathered from
+    the tokens with a few numpy steps over all features (never one Python object per
+    feature); neighbours and boundary segments are tokenized the same way."""
+    nf = span.shape[0]
     ids = np.zeros(nf, np.int64)
     kinds = np.zeros(nf, np.int64)
-    sa, sz = np.zeros(nf, np.int64), fz.copy()
-    ok = (fa + 3 <= fz) & (buf[np.minimum(fa, buf.shape[0] - 1)] == 0x08)
-    c = np.flatnonzero(ok)
-    if c.size:
-        fid, q = wire.varints_at(buf, fa[c] + 1, fz[c])
-        good = q + 2 <= fz[c]
-        tag = buf[np.where(good, q, 0)].astype(np.int64)
-        good &= (tag & 7) == WT_LEN
-        good &= _PTAG[np.minimum(tag >> 3, 15)] > 0
-        ln, va = wire.varints_at(buf, np.where(good, q + 1, fa[c]), fz[c])
-        good &= va + ln.astype(np.int64) == fz[c]
-        c, fid, tag, va = c[good], fid[good], tag[good], va[good]
-        ids[c] = fid.view(np.int64)
-        kinds[c] = tag >> 3
-        sa[c] = va
-    for i in np.flatnonzero(kinds == 0).tolist():
-        kind = 0
-        for fnum, wt, v0, v1 in message_fields(b, int(fa[i]), int(fz[i])):
-            if fnum == 1 and wt == WT_VARINT:
-                ids[i] = signed(v1)
-            elif fnum in _KIND_BY_FIELD and wt == WT_LEN:
-                if kind:
-                    raise Fallback("several feature_data members")
-                kind, sa[i], sz[i] = fnum, v0, v1
-            elif fnum == 1 or fnum in _KIND_BY_FIELD:
-                raise Fallback("map feature wire type")
-        if not kind:
-            raise Fallback("map feature without data")
-        kinds[i] = kind
-    return ids, kinds, sa, sz
-
-
-def decode_features(b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]) -> MapColumns:
-    """Map features, vectorized over all features: the fields before the points (byte tables
-    over a window), the points (runs of equal records), the fields after them, then
-    neighbours and boundary segments (byte tables over the tails, :class:`wire.ByteRegions`),
-    and every value gathered into columns. A points record after another field of its
-    message, which would need upb's merge order, sends the scene to the fallback."""
-    nf = len(feats)
-    ids, kinds, sa, sz = _feature_headers(b, buf, feats)
-    ptag = _PTAG[kinds]
-    head, p0 = _head_fields(buf, sa, sz, ptag)
-    grp, st, p1 = scan_runs(buf, p0, sz, ptag, None)
-    tails = wire.ByteRegions(buf, p1, sz)
-    tail, _ = tails.fields(np.arange(nf), p1, sz)
-    tok = _concat_tokens(head, tail)
+    counts = np.zeros(nf, np.int64)
+    nbytes = buf.shape[0]
+    # a point or a token takes two bytes or more; WOMD writes 29 per point
+    for cap in wire_jit.capacities(nbytes // 2 + 1, nbytes // 16 + 256):
+        pts = np.empty((3, cap), np.float64)
+        cols = wire_jit.token_columns(cap)
+        status, n_pts, n_tok = wire_jit.map_features(
+            buf, unaligned(buf, "<f8"), span[:, 0], span[:, 1], _POINTS_FIELD,
+            ids, kinds, counts, pts, *cols,
+        )  # fmt: skip
+        if status != wire_jit.FULL:
+            break
+    if status != wire_jit.OK:
+        raise Fallback("map feature layout outside the compiled walker")
+    tok = wire.Tokens(*(c[:n_tok] for c in cols))
+    pts = pts[:, :n_pts].T  # column-major [P, 3]: x, y, z contiguous
     kt = kinds[tok.msg]
-    if (tok.fnum == (ptag[tok.msg] >> 3)).any():
-        raise Fallback("points interleaved with other fields")
-    counts = np.bincount(grp, minlength=nf).astype(np.int64)
-    if (counts[kinds == _STOP] > 1).any():
-        raise Fallback("several stop sign positions")
-    pts = decode_points(buf, st)
 
     lane_tok = kt == _LANE
     fields = {name: np.flatnonzero(lane_tok & (tok.fnum == f)) for f, name in _LANE_FIELDS.items()}
@@ -115,7 +74,7 @@ def decode_features(b: bytes, buf: np.ndarray, feats: list[tuple[int, int]]) -> 
     exit_ = _int64_lists(buf, tok, fields["exit"], nf)
     controlled = _int64_lists(buf, tok, np.flatnonzero((kt == _STOP) & (tok.fnum == 1)), nf)
 
-    left_nb, right_nb, left_b, right_b = _lane_links(tails, tok, fields, nf)
+    left_nb, right_nb, left_b, right_b = _lane_links(buf, tok, fields, nf)
     return MapColumns(
         ids=ids,
         kinds=kinds.astype(np.int8),
@@ -163,22 +122,21 @@ def _scalar_columns(
 
 
 def _lane_links(
-    tails: wire.ByteRegions, tok: wire.Tokens, fields: dict[str, np.ndarray], nf: int
+    buf: np.ndarray, tok: wire.Tokens, fields: dict[str, np.ndarray], nf: int
 ) -> tuple[NeighborColumns, NeighborColumns, tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
     """Left and right neighbours, left and right boundary segments (offsets, ``[M, 4]`` rows)
     of all lanes. Neighbours of both sides share one index space (left first); boundary
     segments another (lane left, lane right, then the neighbours' in neighbour order)."""
     nb_sel = [_sub_messages(tok, fields[s]) for s in ("left_nb", "right_nb")]
     nb_all = np.concatenate(nb_sel)
-    nb_feat = tok.msg[nb_all]
-    ntok, _ = tails.fields(nb_feat, tok.start[nb_all], tok.end[nb_all])
+    ntok = wire_jit.message_tokens(buf, tok.start[nb_all], tok.end[nb_all])
     k = nb_all.shape[0]
     nb_rows = _scalar_rows(ntok, k, _NEIGHBOR_SPEC)
     nbb = _sub_messages(ntok, np.flatnonzero(ntok.fnum == 6))
     lb_sel = [_sub_messages(tok, fields[s]) for s in ("left_b", "right_b")]
     lb = np.concatenate(lb_sel)
-    btok, _ = tails.fields(
-        np.concatenate((tok.msg[lb], nb_feat[ntok.msg[nbb]])),
+    btok = wire_jit.message_tokens(
+        buf,
         np.concatenate((tok.start[lb], ntok.start[nbb])),
         np.concatenate((tok.end[lb], ntok.end[nbb])),
     )
@@ -206,33 +164,6 @@ def _lane_links(
         segments(0, 0, n_left),
         segments(1, n_left, n_lane_b),
     )
-
-
-def _head_fields(
-    buf: np.ndarray, sa: np.ndarray, sz: np.ndarray, ptag: np.ndarray
-) -> tuple[wire.Tokens, np.ndarray]:
-    """The fields before the first points record of each feature's sub-message, and where
-    they stop. Read from byte tables over the first :data:`_HEAD_WINDOW` bytes (the canonical
-    heads fit: speed, type and interpolating of a lane take 13), else in lockstep."""
-    win = np.minimum(sz, sa + _HEAD_WINDOW)
-    heads = wire.ByteRegions(buf, sa, win)
-    tok, p0 = heads.fields(np.arange(sa.shape[0]), sa, win, stop_tag=ptag, decode_ends=sz)
-    if ((p0 >= win) & (win < sz)).any() or (p0 > win).any():  # a head longer than the window
-        return wire.tokenize(buf, sa, sz, stop_tag=ptag)
-    return tok, p0
-
-
-_HEAD_WINDOW = 24
-
-
-def _concat_tokens(a: wire.Tokens, b: wire.Tokens) -> wire.Tokens:
-    """Both token sets merged in (message, position) order."""
-    cols = [
-        np.concatenate((getattr(a, k), getattr(b, k)))
-        for k in ("msg", "fnum", "wt", "start", "end", "value")
-    ]
-    order = np.lexsort((cols[3], cols[0]))
-    return wire.Tokens(*(c[order] for c in cols))
 
 
 def _last_per_message(tok: wire.Tokens, sel: np.ndarray, wt: int) -> tuple[np.ndarray, np.ndarray]:
