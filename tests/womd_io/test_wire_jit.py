@@ -91,16 +91,19 @@ def test_malformed_fields_fall_back(body: bytes) -> None:
 
 
 def test_scene_with_more_points_and_lane_states_than_guessed() -> None:
-    """A lane of 6,000 empty MapPoints and a step of 1,500 empty lane states outgrow the
-    first output sizes (bytes / 16 + 256): the walkers retry and the scene is still decoded
-    by the fast path, equal to upb's."""
+    """A lane of 6,000 empty MapPoints, a stop sign of 5,000 packed one-byte lane ids and a
+    step of 1,500 empty lane states outgrow the first output sizes (bytes / 16 + 256): the
+    walkers retry and the scene is still decoded by the fast path, equal to upb's."""
     lane = b"".join(ld(8, b"") for _ in range(6000)) + ld(8, point(1.0, 2.0, 3.0))
+    stop = ld(1, b"".join(varint(i % 128) for i in range(5000))) + ld(2, point(0.0, 1.0))
     states = b"".join(ld(1, b"") for _ in range(1500)) + ld(1, vint(1, 9) + vint(2, 4))
     payload = (
-        ld(5, b"big") + f64(1, 0.0) + ld(8, vint(1, 5) + ld(3, lane)) + ld(7, states)
+        ld(5, b"big") + f64(1, 0.0) + ld(8, vint(1, 5) + ld(3, lane))
+        + ld(8, vint(1, 6) + ld(7, stop)) + ld(7, states)
     )  # fmt: skip
     scn, cols = codec._fast_decode(payload)  # raises Fallback if a walker gave up
-    assert cols.points.shape == (6001, 3) and cols.points[-1].tolist() == [1.0, 2.0, 3.0]
+    assert cols.points.shape == (6002, 3) and cols.points[-2].tolist() == [1.0, 2.0, 3.0]
+    assert cols.controlled_lanes.tolist() == [i % 128 for i in range(5000)]
     assert scn.signal_states.lane_id.shape == (1501,)
     assert scn.signal_states.lane_id[-1] == 9 and scn.signal_states.state[-1] == 4
     assert_scenarios_equal(decode_scenario(payload), decode_scenario_generic(payload))

@@ -225,25 +225,101 @@ def lane_states(
     return OK, r
 
 
+# (kind, field number) -> what the feature walker does with it: a scalar into ``codes`` row
+# 0-2 (lane type, interpolating, line type), the speed limit, or a list into ``lists`` row 0-2
+# (entry lanes, exit lanes, controlled lanes); map.proto field numbers
+_LANE, _ROAD_LINE, _ROAD_EDGE, _STOP_SIGN = 3, 4, 5, 7
+_LANE_TYPE_MAX, _ROAD_LINE_MAX, _ROAD_EDGE_MAX = 3, 8, 2  # closed enums (map.proto)
+
+
+@njit(cache=True, inline="always")  # type: ignore[misc]
+def _list_row(kind: Any, f: Any) -> Any:
+    """Row of ``lists`` for a repeated int64 member field, -1 for other fields."""
+    if kind == _LANE and (f == 9 or f == 10):
+        return f - 9
+    if kind == _STOP_SIGN and f == 1:
+        return 2
+    return -1
+
+
+@njit(cache=True, inline="always")  # type: ignore[misc]
+def _scalar_field(
+    d8: Any, kind: Any, f: Any, wt: Any, v: Any, a: Any, i: Any, speed: Any, codes: Any
+) -> Any:
+    """Store a scalar member field (the last one wins); 1 done, 0 not a scalar, -1 fallback
+    (a wrong wire type or a closed enum value outside it, an unknown field in upb)."""
+    if kind == _LANE and f == 1:
+        if wt != _WT_I64:
+            return -1
+        speed[i] = d8[a]
+        return 1
+    if kind == _LANE and (f == 2 or f == 3):
+        if wt != _WT_VARINT or (f == 2 and v > _LANE_TYPE_MAX):
+            return -1
+        codes[f - 2, i] = np.int64(v) if f == 2 else np.int64(v != 0)
+        return 1
+    if (kind == _ROAD_LINE or kind == _ROAD_EDGE) and f == 1:
+        hi = _ROAD_LINE_MAX if kind == _ROAD_LINE else _ROAD_EDGE_MAX
+        if wt != _WT_VARINT or v > hi:
+            return -1
+        codes[2, i] = np.int64(v)
+        return 1
+    return 0
+
+
+@njit(cache=True, inline="always")  # type: ignore[misc]
+def _list_values(
+    buf: Any, wt: Any, v: Any, a: Any, e: Any, row: Any, lists: Any, n_list: Any
+) -> Any:
+    """Append a repeated int64 field (one varint, or a packed run ``buf[a:e]``) to
+    ``lists[row]``; 1 done, 0 the row is full, -1 fallback."""
+    if wt == _WT_VARINT:
+        if n_list[row] >= lists.shape[1]:
+            return 0
+        lists[row, n_list[row]] = np.int64(v)
+        n_list[row] += 1
+        return 1
+    if wt != _WT_LEN:
+        return -1
+    q = a
+    while q < e:
+        x, q = _varint(buf, q, e)
+        if q < 0:
+            return -1  # a packed run ending inside a varint
+        if n_list[row] >= lists.shape[1]:
+            return 0
+        lists[row, n_list[row]] = np.int64(x)
+        n_list[row] += 1
+    return 1
+
+
 @njit(
     types.UniTuple(types.int64, 3)(
-        _BUF, _F8V, _IDX, _IDX, _IDX, _I64, _I64, _I64, types.float64[:, ::1], *_TOKENS
+        _BUF, _F8V, _IDX, _IDX, _IDX, _I64, _I64, _I64, types.float64[:, ::1],
+        types.float64[::1], types.int64[:, ::1], types.int64[:, ::1], types.int64[:, ::1],
+        _I64, *_TOKENS,
     ),
     cache=True,
-)  # type: ignore[misc]
+)  # type: ignore[misc]  # fmt: skip
 def map_features(
     buf: Any, d8: Any, fa: Any, fz: Any, points_field: Any,
     ids: Any, kinds: Any, counts: Any, pts: Any,
+    speed: Any, codes: Any, list_counts: Any, lists: Any, n_list: Any,
     t_msg: Any, t_fnum: Any, t_wt: Any, t_start: Any, t_end: Any, t_val: Any,
 ) -> tuple[int, int, int]:  # fmt: skip
     """Decode the ``MapFeature`` messages ``buf[fa[i]:fz[i]]`` (``[F]``): ``ids`` (field 1),
     ``kinds`` (the field number of the one ``feature_data`` member present: those with
     ``points_field[kind] > 0``), ``counts`` (points per feature) and the points themselves,
-    ``pts`` ``[3, P]`` (MapPoint x, y, z: fields 1-3, absent 0), in wire order. Every other
-    field of a member is emitted as a token (feature, field number, wire type, value start,
-    value end, varint value) in wire order, for the column readers of :mod:`womd_io.wire_map`.
-    Returns (status, points, tokens). Fields of a ``MapFeature`` other than its id and members
-    are unknown fields, which upb keeps aside and the reference decoder ignores."""
+    ``pts`` ``[3, P]`` (MapPoint x, y, z: fields 1-3, absent 0), in wire order.
+
+    The member's scalars go to ``speed`` ``[F]`` (lane speed limit) and ``codes`` ``[3, F]``
+    (lane type, interpolating, road line / edge type; zeros where absent), its int64 lists to
+    ``lists`` ``[3, cap]`` (entry lanes, exit lanes, stop-sign lanes; ``n_list`` ``[3]``
+    values each, ``list_counts`` ``[3, F]`` per feature). Every other member field is
+    emitted as a token (feature, field number, wire type, value start, value end, varint
+    value) in wire order, for the neighbour and boundary readers of :mod:`womd_io.wire_map`.
+    Returns (status, points, tokens). Fields of a ``MapFeature`` other than its id and
+    members are unknown fields, which upb keeps aside and the reference decoder ignores."""
     np_, nt = 0, 0
     for i in range(fa.shape[0]):
         p, z = fa[i], fz[i]
@@ -269,7 +345,7 @@ def map_features(
             return FALLBACK, 0, 0
         kinds[i] = kind
         pf = points_field[kind]
-        single = kind == 7  # a stop sign's position is one MapPoint, not a list
+        single = kind == _STOP_SIGN  # a stop sign's position is one MapPoint, not a list
         p, c = sa, 0
         while p < sz:
             key, p = _varint(buf, p, sz)
@@ -279,6 +355,7 @@ def map_features(
             v, a, p = _skip(buf, wt, p, sz)
             if p < 0:
                 return FALLBACK, 0, 0
+            row = _list_row(kind, f)
             if f == pf:
                 if wt != _WT_LEN or (single and c > 0):
                     return FALLBACK, 0, 0
@@ -288,12 +365,22 @@ def map_features(
                     return FALLBACK, 0, 0
                 np_ += 1
                 c += 1
-            elif nt >= t_msg.shape[0]:
-                return FULL, 0, 0
+            elif row >= 0:
+                before = n_list[row]
+                done = _list_values(buf, wt, v, a, p, row, lists, n_list)
+                if done <= 0:
+                    return (FULL if done == 0 else FALLBACK), 0, 0
+                list_counts[row, i] += n_list[row] - before
             else:
-                t_msg[nt], t_fnum[nt], t_wt[nt] = i, f, wt
-                t_start[nt], t_end[nt], t_val[nt] = a, p, v
-                nt += 1
+                done = _scalar_field(d8, kind, f, wt, v, a, i, speed, codes)
+                if done < 0:
+                    return FALLBACK, 0, 0
+                if done == 0:
+                    if nt >= t_msg.shape[0]:
+                        return FULL, 0, 0
+                    t_msg[nt], t_fnum[nt], t_wt[nt] = i, f, wt
+                    t_start[nt], t_end[nt], t_val[nt] = a, p, v
+                    nt += 1
         counts[i] = c
     return OK, np_, nt
 

@@ -18,78 +18,61 @@ from womd_io import wire, wire_jit
 from womd_io.columns import MapColumns, NeighborColumns, offsets_of
 from womd_io.proto_fields import POINTS_FIELD
 from womd_io.scenario import MapFeatureKind
-from womd_io.wire import WT_I64, WT_LEN, WT_VARINT, Fallback, unaligned
+from womd_io.wire import WT_LEN, WT_VARINT, Fallback, unaligned
 
 __all__ = ["decode_features"]
 
-_KIND_BY_FIELD = {int(k): k for k in MapFeatureKind}
-_LANE, _STOP = int(MapFeatureKind.LANE), int(MapFeatureKind.STOP_SIGN)
+_LANE = int(MapFeatureKind.LANE)
 # MapFeature member field number (= kind code) -> field number of its points (0: no member)
 _POINTS_FIELD = np.zeros(16, np.int64)
 for _k, _f in POINTS_FIELD.items():
     _POINTS_FIELD[int(_k)] = _f
-# LaneCenter field number -> what it holds (map.proto); other field numbers are unknown
-# fields, which upb keeps aside and the generic path ignores, so the fast path ignores them
-_LANE_FIELDS = {1: "speed", 2: "lane_type", 3: "interpolating", 9: "entry", 10: "exit",
-                11: "left_nb", 12: "right_nb", 13: "left_b", 14: "right_b"}  # fmt: skip
-_ENUM_MAX = {  # closed proto2 enums: a value outside them is an unknown field in upb
-    "lane_type": 3,
-    (int(MapFeatureKind.ROAD_LINE), 1): 8,
-    (int(MapFeatureKind.ROAD_EDGE), 1): 2,
-}
+# LaneCenter fields left as tokens by the walker (map.proto): neighbours and boundaries;
+# other field numbers are unknown fields, which upb keeps aside and the generic path ignores
+_LINK_FIELDS = {11: "left_nb", 12: "right_nb", 13: "left_b", 14: "right_b"}
 _NEIGHBOR_SPEC = ((1, "i64"), (2, "i32"), (3, "i32"), (4, "i32"), (5, "i32"))
 _BOUNDARY_SPEC = ((1, "i32"), (2, "i32"), (3, "i64"), (4, 8))
 
 
 def decode_features(buf: np.ndarray, span: np.ndarray) -> MapColumns:
-    """Map features: ids, kinds, points and the tokens of every other member field by the
-    compiled walker (:func:`womd_io.wire_jit.map_features`), then each column gathered from
-    the tokens with a few numpy steps over all features (never one Python object per
-    feature); neighbours and boundary segments are tokenized the same way."""
+    """Map features: ids, kinds, points, scalars and lane lists by the compiled walker
+    (:func:`womd_io.wire_jit.map_features`); neighbours and boundary segments from the
+    tokens it leaves, tokenized in turn, with a few numpy steps over all features (never one
+    Python object per feature). ``span``: ``[F, 2]`` byte spans of the ``MapFeature``s."""
     nf = span.shape[0]
-    ids = np.zeros(nf, np.int64)
-    kinds = np.zeros(nf, np.int64)
-    counts = np.zeros(nf, np.int64)
     nbytes = buf.shape[0]
-    # a point or a token takes two bytes or more; WOMD writes 29 per point
-    for cap in wire_jit.capacities(nbytes // 2 + 1, nbytes // 16 + 256):
-        pts = np.empty((3, cap), np.float64)
-        cols = wire_jit.token_columns(cap)
+    # a point, a token or a list value takes a byte or more; WOMD writes 29 per point
+    for cap in wire_jit.capacities(nbytes + 1, nbytes // 16 + 256):
+        out = _FeatureArrays(nf, cap)
         status, n_pts, n_tok = wire_jit.map_features(
-            buf, unaligned(buf, "<f8"), span[:, 0], span[:, 1], _POINTS_FIELD,
-            ids, kinds, counts, pts, *cols,
-        )  # fmt: skip
+            buf, unaligned(buf, "<f8"), span[:, 0], span[:, 1], _POINTS_FIELD, *out.arrays()
+        )
         if status != wire_jit.FULL:
             break
     if status != wire_jit.OK:
         raise Fallback("map feature layout outside the compiled walker")
-    tok = wire.Tokens(*(c[:n_tok] for c in cols))
-    pts = pts[:, :n_pts].T  # column-major [P, 3]: x, y, z contiguous
-    kt = kinds[tok.msg]
-
-    lane_tok = kt == _LANE
-    fields = {name: np.flatnonzero(lane_tok & (tok.fnum == f)) for f, name in _LANE_FIELDS.items()}
-    speed, lane_type, interp, line_type = _scalar_columns(buf, tok, fields, kt, nf)
-    entry = _int64_lists(buf, tok, fields["entry"], nf)
-    exit_ = _int64_lists(buf, tok, fields["exit"], nf)
-    controlled = _int64_lists(buf, tok, np.flatnonzero((kt == _STOP) & (tok.fnum == 1)), nf)
-
+    tok = wire.Tokens(*(c[:n_tok] for c in out.tokens))
+    lane_tok = out.kinds[tok.msg] == _LANE
+    fields = {name: np.flatnonzero(lane_tok & (tok.fnum == f)) for f, name in _LINK_FIELDS.items()}
     left_nb, right_nb, left_b, right_b = _lane_links(buf, tok, fields, nf)
+    lists = [
+        (offsets_of(out.list_counts[r]), out.lists[r, : out.n_list[r]].copy()) for r in range(3)
+    ]
     return MapColumns(
-        ids=ids,
-        kinds=kinds.astype(np.int8),
-        point_offsets=offsets_of(counts),
-        points=pts,
-        lane_type=lane_type,
-        speed_limit_mph=speed,
-        interpolating=interp,
-        line_type=line_type,
-        entry_offsets=entry[0],
-        entry_lanes=entry[1],
-        exit_offsets=exit_[0],
-        exit_lanes=exit_[1],
-        controlled_offsets=controlled[0],
-        controlled_lanes=controlled[1],
+        ids=out.ids,
+        kinds=out.kinds.astype(np.int8),
+        point_offsets=offsets_of(out.counts),
+        points=out.pts[:, :n_pts].T,  # column-major [P, 3]: x, y, z contiguous
+        lane_type=out.codes[0].astype(np.int8),
+        speed_limit_mph=out.speed,
+        interpolating=out.codes[1].astype(bool),
+        line_type=out.codes[2].astype(np.int8),
+        entry_offsets=lists[0][0],
+        entry_lanes=lists[0][1],
+        exit_offsets=lists[1][0],
+        exit_lanes=lists[1][1],
+        controlled_offsets=lists[2][0],
+        controlled_lanes=lists[2][1],
         left_neighbors=left_nb,
         right_neighbors=right_nb,
         left_boundary_offsets=left_b[0],
@@ -99,26 +82,27 @@ def decode_features(buf: np.ndarray, span: np.ndarray) -> MapColumns:
     )
 
 
-def _scalar_columns(
-    buf: np.ndarray, tok: wire.Tokens, fields: dict[str, np.ndarray], kt: np.ndarray, nf: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``[F]`` speed limit, lane type, interpolating and line type of every feature (0 where
-    the feature has none; the last occurrence wins, as in upb). ``kt``: each token's kind."""
-    speed = np.zeros(nf, np.float64)
-    m, i = _last_per_message(tok, fields["speed"], WT_I64)
-    speed[m] = unaligned(buf, "<f8")[tok.start[i]]
-    lane_type = np.zeros(nf, np.int8)
-    m, i = _last_per_message(tok, fields["lane_type"], WT_VARINT)
-    lane_type[m] = _checked_enum(tok.value[i], _ENUM_MAX["lane_type"])
-    interp = np.zeros(nf, bool)
-    m, i = _last_per_message(tok, fields["interpolating"], WT_VARINT)
-    interp[m] = tok.value[i] != 0
-    line_type = np.zeros(nf, np.int8)
-    for kind in (MapFeatureKind.ROAD_LINE, MapFeatureKind.ROAD_EDGE):
-        sel = np.flatnonzero((kt == int(kind)) & (tok.fnum == 1))
-        m, i = _last_per_message(tok, sel, WT_VARINT)
-        line_type[m] = _checked_enum(tok.value[i], _ENUM_MAX[(int(kind), 1)])
-    return speed, lane_type, interp, line_type
+class _FeatureArrays:
+    """The output arrays of :func:`womd_io.wire_jit.map_features` for ``nf`` features and up
+    to ``cap`` points, tokens and list values (fresh for every try)."""
+
+    def __init__(self, nf: int, cap: int) -> None:
+        self.ids = np.zeros(nf, np.int64)
+        self.kinds = np.zeros(nf, np.int64)
+        self.counts = np.zeros(nf, np.int64)
+        self.pts = np.empty((3, cap), np.float64)
+        self.speed = np.zeros(nf, np.float64)
+        self.codes = np.zeros((3, nf), np.int64)  # lane type, interpolating, line type
+        self.list_counts = np.zeros((3, nf), np.int64)  # entry, exit, stop-sign lanes
+        self.lists = np.empty((3, cap), np.int64)
+        self.n_list = np.zeros(3, np.int64)
+        self.tokens = wire_jit.token_columns(cap)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return (
+            self.ids, self.kinds, self.counts, self.pts, self.speed, self.codes,
+            self.list_counts, self.lists, self.n_list, *self.tokens,
+        )  # fmt: skip
 
 
 def _lane_links(
@@ -188,29 +172,6 @@ def _sub_messages(tok: wire.Tokens, sel: np.ndarray) -> np.ndarray:
     if (tok.wt[sel] != WT_LEN).any():
         raise Fallback("sub-message wire type")
     return sel
-
-
-def _int64_lists(
-    buf: np.ndarray, tok: wire.Tokens, sel: np.ndarray, n: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(offsets ``[n + 1]``, values int64) of a repeated int64 field whose tokens are ``sel``:
-    unpacked (one varint each) and packed (LEN) occurrences, in order, as upb accepts both."""
-    wt = tok.wt[sel]
-    if not ((wt == WT_VARINT) | (wt == WT_LEN)).all():
-        raise Fallback("repeated int64 wire type")
-    packed = np.flatnonzero(wt == WT_LEN)
-    pv, pc = wire.packed_varints(buf, tok.start[sel[packed]], tok.end[sel[packed]])
-    cnt = np.ones(sel.shape[0], np.int64)
-    cnt[packed] = pc
-    first = np.cumsum(cnt) - cnt
-    vals = np.zeros(int(cnt.sum()), np.uint64)
-    single = np.flatnonzero(wt == WT_VARINT)
-    vals[first[single]] = tok.value[sel[single]]
-    if pv.size:
-        inner = np.arange(pv.shape[0]) - np.repeat(np.cumsum(pc) - pc, pc)
-        vals[np.repeat(first[packed], pc) + inner] = pv
-    per = np.bincount(tok.msg[sel], weights=cnt, minlength=n).astype(np.int64)
-    return offsets_of(per), vals.view(np.int64)
 
 
 def _scalar_rows(tok: wire.Tokens, n: int, spec: tuple[tuple[int, object], ...]) -> np.ndarray:
