@@ -22,7 +22,7 @@ from womd_io.atomic import temp_name
 from womd_io.codec import decode_scenario, scenario_to_proto
 from womd_io.convert import load_manifest
 from womd_io.proto import scenario_pb2
-from womd_io.tables import SCHEMAS, TABLE_NAMES
+from womd_io.tables import SCHEMAS, TABLE_NAMES, nullable
 from womd_io.tfrecord import RecordError, iter_records, write_records
 
 
@@ -108,17 +108,28 @@ def test_datasets_written_with_zstd_still_read_the_same(
     tmp_path: Path, womd_sample_path: Path, converted: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Datasets converted before the writer moved to LZ4 + byte stream split (zstd level 1,
-    plain floats; same schema version) read back field by field as the new ones do."""
+    plain floats) and to required columns (every field nullable; same schema version) read
+    back field by field as the new ones do."""
     conv = importlib.import_module("womd_io.convert")  # the package's `convert` is the function
     old = {"compression": "zstd", "compression_level": 1, "write_statistics": ["scenario_id"],
            "write_page_checksum": True}  # fmt: skip
     monkeypatch.setattr(conv, "_PARQUET_OPTS", old)
     monkeypatch.setattr(conv, "_float_columns", lambda schema: [])
+    legacy = {t: nullable(schema) for t, schema in SCHEMAS.items()}
+    flush = conv.TableBuilder.flush
+    monkeypatch.setattr(conv, "SCHEMAS", legacy)
+    monkeypatch.setattr(
+        conv.TableBuilder, "flush", lambda b: {t: x.cast(legacy[t]) for t, x in flush(b).items()}
+    )
     report = convert([womd_sample_path], tmp_path / "old", progress=False)
     assert report.exit_code == 0
     col = pq.ParquetFile(next((tmp_path / "old" / "tracks").glob("*.parquet"))).metadata
     assert col.row_group(0).column(9).compression == "ZSTD"
     assert "BYTE_STREAM_SPLIT" not in col.row_group(0).column(9).encodings
+    old_x = pq.read_schema(next((tmp_path / "old" / "map_features").glob("*.parquet"))).field("x")
+    assert old_x.nullable and old_x.type.value_field.nullable
+    new_x = pq.read_schema(next((converted / "map_features").glob("*.parquet"))).field("x")
+    assert not new_x.nullable and not new_x.type.value_field.nullable
     (old_scn,) = read_scenarios(tmp_path / "old")
     (new_scn,) = read_scenarios(converted)
     assert_scenarios_equal(old_scn, new_scn)

@@ -43,7 +43,7 @@ from womd_io.storage import (
     parent_of,
     protocol,
 )
-from womd_io.tables import SCHEMAS, TABLE_NAMES, scenarios_from_tables
+from womd_io.tables import SCHEMAS, TABLE_NAMES, nullable, scenarios_from_tables
 from womd_io.tfrecord import RecordError, iter_records
 
 __all__ = [
@@ -182,7 +182,8 @@ def _open_checked(
         k = want.get_field_index(name)
         want = want.set(k, want.field(k).with_type(pa.dictionary(pa.int32(), pa.string())))
     try:
-        schema_ok = pf.schema_arrow.remove_metadata().equals(want)
+        found = pf.schema_arrow.remove_metadata()
+        schema_ok = found.equals(want) or found.equals(nullable(want))  # see tables.nullable
         rows = pf.metadata.num_rows
     except _DAMAGE as exc:
         raise IntegrityError(

@@ -42,10 +42,42 @@ __all__ = [
     "MAP_FEATURES_SCHEMA",
     "SIGNAL_STATES_SCHEMA",
     "SCHEMAS",
+    "required",
+    "nullable",
     "TableBuilder",
     "scenarios_to_tables",
     "scenarios_from_tables",
 ]
+
+
+def _required_type(typ: pa.DataType) -> pa.DataType:
+    if pa.types.is_list(typ):
+        return pa.list_(pa.field(typ.value_field.name, _required_type(typ.value_type), False))
+    if pa.types.is_struct(typ):
+        return pa.struct([pa.field(f.name, _required_type(f.type), False) for f in typ])
+    return typ
+
+
+def _nullable_type(typ: pa.DataType) -> pa.DataType:
+    if pa.types.is_list(typ):
+        return pa.list_(pa.field(typ.value_field.name, _nullable_type(typ.value_type)))
+    if pa.types.is_struct(typ):
+        return pa.struct([pa.field(f.name, _nullable_type(f.type)) for f in typ])
+    return typ
+
+
+def required(schema: pa.Schema) -> pa.Schema:
+    """``schema`` with every column, list item and struct field non-nullable: no value of a
+    converted scene is ever null, and required columns spare Parquet's definition levels
+    (a fifth of the write time; docs/benchmarks.md, "Conversion with compiled walkers")."""
+    return pa.schema([pa.field(f.name, _required_type(f.type), False) for f in schema])
+
+
+def nullable(schema: pa.Schema) -> pa.Schema:
+    """``schema`` with everything nullable: the types Arrow's builders give, and the
+    declaration of files of schema version 2 written before the tables became required
+    (read alike: the values are the same)."""
+    return pa.schema([pa.field(f.name, _nullable_type(f.type)) for f in schema])
 
 
 BOUNDARY_TYPE = pa.struct(
@@ -67,86 +99,94 @@ NEIGHBOR_TYPE = pa.struct(
     ]
 )
 
-SCENARIOS_SCHEMA = pa.schema(
-    [
-        ("scenario_id", pa.string()),
-        ("num_steps", pa.int32()),
-        ("current_time_index", pa.int32()),
-        ("sdc_track_index", pa.int32()),
-        ("num_tracks", pa.int32()),
-        ("num_map_features", pa.int32()),
-        ("num_dynamic_map_states", pa.int32()),
-        ("num_signal_states", pa.int32()),
-        ("timestamps_seconds", pa.list_(pa.float64())),
-        ("tracks_to_predict", pa.list_(pa.int32())),
-        ("tracks_to_predict_difficulty", pa.list_(pa.int8())),
-        ("objects_of_interest", pa.list_(pa.int32())),
-        ("source_file", pa.string()),
-        ("record_index", pa.int64()),
-        ("record_offset", pa.int64()),
-        ("extra_fields", pa.binary()),
-    ]
+SCENARIOS_SCHEMA = required(
+    pa.schema(
+        [
+            ("scenario_id", pa.string()),
+            ("num_steps", pa.int32()),
+            ("current_time_index", pa.int32()),
+            ("sdc_track_index", pa.int32()),
+            ("num_tracks", pa.int32()),
+            ("num_map_features", pa.int32()),
+            ("num_dynamic_map_states", pa.int32()),
+            ("num_signal_states", pa.int32()),
+            ("timestamps_seconds", pa.list_(pa.float64())),
+            ("tracks_to_predict", pa.list_(pa.int32())),
+            ("tracks_to_predict_difficulty", pa.list_(pa.int8())),
+            ("objects_of_interest", pa.list_(pa.int32())),
+            ("source_file", pa.string()),
+            ("record_index", pa.int64()),
+            ("record_offset", pa.int64()),
+            ("extra_fields", pa.binary()),
+        ]
+    )
 )
 
-TRACKS_SCHEMA = pa.schema(
-    [
-        ("scenario_id", pa.string()),
-        ("track_index", pa.int32()),
-        ("step", pa.int16()),
-        ("object_id", pa.int64()),
-        ("object_type", pa.int8()),
-        ("is_sdc", pa.bool_()),
-        ("to_predict", pa.bool_()),
-        ("difficulty", pa.int8()),
-        ("object_of_interest", pa.bool_()),
-        ("center_x", pa.float64()),
-        ("center_y", pa.float64()),
-        ("center_z", pa.float64()),
-        ("length", pa.float32()),
-        ("width", pa.float32()),
-        ("height", pa.float32()),
-        ("heading", pa.float32()),
-        ("velocity_x", pa.float32()),
-        ("velocity_y", pa.float32()),
-        ("valid", pa.bool_()),
-        ("present", pa.uint16()),
-    ]
+TRACKS_SCHEMA = required(
+    pa.schema(
+        [
+            ("scenario_id", pa.string()),
+            ("track_index", pa.int32()),
+            ("step", pa.int16()),
+            ("object_id", pa.int64()),
+            ("object_type", pa.int8()),
+            ("is_sdc", pa.bool_()),
+            ("to_predict", pa.bool_()),
+            ("difficulty", pa.int8()),
+            ("object_of_interest", pa.bool_()),
+            ("center_x", pa.float64()),
+            ("center_y", pa.float64()),
+            ("center_z", pa.float64()),
+            ("length", pa.float32()),
+            ("width", pa.float32()),
+            ("height", pa.float32()),
+            ("heading", pa.float32()),
+            ("velocity_x", pa.float32()),
+            ("velocity_y", pa.float32()),
+            ("valid", pa.bool_()),
+            ("present", pa.uint16()),
+        ]
+    )
 )
 
-MAP_FEATURES_SCHEMA = pa.schema(
-    [
-        ("scenario_id", pa.string()),
-        ("feature_index", pa.int32()),
-        ("feature_id", pa.int64()),
-        ("kind", pa.int8()),
-        ("num_points", pa.int32()),
-        ("x", pa.list_(pa.float64())),
-        ("y", pa.list_(pa.float64())),
-        ("z", pa.list_(pa.float64())),
-        ("lane_type", pa.int8()),
-        ("speed_limit_mph", pa.float64()),
-        ("interpolating", pa.bool_()),
-        ("entry_lanes", pa.list_(pa.int64())),
-        ("exit_lanes", pa.list_(pa.int64())),
-        ("left_neighbors", pa.list_(NEIGHBOR_TYPE)),
-        ("right_neighbors", pa.list_(NEIGHBOR_TYPE)),
-        ("left_boundaries", pa.list_(BOUNDARY_TYPE)),
-        ("right_boundaries", pa.list_(BOUNDARY_TYPE)),
-        ("line_type", pa.int8()),
-        ("controlled_lanes", pa.list_(pa.int64())),
-    ]
+MAP_FEATURES_SCHEMA = required(
+    pa.schema(
+        [
+            ("scenario_id", pa.string()),
+            ("feature_index", pa.int32()),
+            ("feature_id", pa.int64()),
+            ("kind", pa.int8()),
+            ("num_points", pa.int32()),
+            ("x", pa.list_(pa.float64())),
+            ("y", pa.list_(pa.float64())),
+            ("z", pa.list_(pa.float64())),
+            ("lane_type", pa.int8()),
+            ("speed_limit_mph", pa.float64()),
+            ("interpolating", pa.bool_()),
+            ("entry_lanes", pa.list_(pa.int64())),
+            ("exit_lanes", pa.list_(pa.int64())),
+            ("left_neighbors", pa.list_(NEIGHBOR_TYPE)),
+            ("right_neighbors", pa.list_(NEIGHBOR_TYPE)),
+            ("left_boundaries", pa.list_(BOUNDARY_TYPE)),
+            ("right_boundaries", pa.list_(BOUNDARY_TYPE)),
+            ("line_type", pa.int8()),
+            ("controlled_lanes", pa.list_(pa.int64())),
+        ]
+    )
 )
 
-SIGNAL_STATES_SCHEMA = pa.schema(
-    [
-        ("scenario_id", pa.string()),
-        ("step", pa.int16()),
-        ("lane_id", pa.int64()),
-        ("state", pa.int8()),
-        ("stop_x", pa.float64()),
-        ("stop_y", pa.float64()),
-        ("stop_z", pa.float64()),
-    ]
+SIGNAL_STATES_SCHEMA = required(
+    pa.schema(
+        [
+            ("scenario_id", pa.string()),
+            ("step", pa.int16()),
+            ("lane_id", pa.int64()),
+            ("state", pa.int8()),
+            ("stop_x", pa.float64()),
+            ("stop_y", pa.float64()),
+            ("stop_z", pa.float64()),
+        ]
+    )
 )
 
 SCHEMAS: dict[str, pa.Schema] = {
@@ -263,7 +303,7 @@ def _scenarios_table(
         "record_offset": pa.array([src[2] for src in sources], pa.int64()),
         "extra_fields": pa.array([s.extra_fields for s in scenarios], pa.binary()),
     }
-    return pa.Table.from_pydict(cols, schema=SCENARIOS_SCHEMA)
+    return pa.Table.from_pydict(cols, schema=nullable(SCENARIOS_SCHEMA)).cast(SCENARIOS_SCHEMA)
 
 
 def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
@@ -312,7 +352,7 @@ def _tracks_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
         c if isinstance(c, pa.Array) else pa.array(c, TRACKS_SCHEMA.field(k).type)
         for k, c in cols.items()
     ]
-    return pa.Table.from_arrays(arrays, schema=TRACKS_SCHEMA)
+    return pa.Table.from_arrays(arrays, schema=nullable(TRACKS_SCHEMA)).cast(TRACKS_SCHEMA)
 
 
 def _cat_lists(
@@ -419,7 +459,9 @@ def _map_table(cols: list[MapColumns], ids: list[str]) -> pa.Table:
         pa.array(cat("line_type", np.int8), pa.int8()),
         ints("controlled_offsets", "controlled_lanes"),
     ]
-    return pa.Table.from_arrays(arrays, schema=MAP_FEATURES_SCHEMA)
+    return pa.Table.from_arrays(arrays, schema=nullable(MAP_FEATURES_SCHEMA)).cast(
+        MAP_FEATURES_SCHEMA
+    )
 
 
 def _signals_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
@@ -443,7 +485,9 @@ def _signals_table(scenarios: Sequence[Scenario], ids: list[str]) -> pa.Table:
         pa.array(np.ascontiguousarray(stop[:, 1]), pa.float64()),
         pa.array(np.ascontiguousarray(stop[:, 2]), pa.float64()),
     ]
-    return pa.Table.from_arrays(arrays, schema=SIGNAL_STATES_SCHEMA)
+    return pa.Table.from_arrays(arrays, schema=nullable(SIGNAL_STATES_SCHEMA)).cast(
+        SIGNAL_STATES_SCHEMA
+    )
 
 
 # --------------------------------------------------------------------------------------
