@@ -4,6 +4,10 @@ sub-messages outgrow the guesses decoded by the fast path exactly as upb does.""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from womd_helpers import assert_scenarios_equal, f32, f64, ld, point, varint, vint
@@ -124,3 +128,23 @@ def test_tracks_interleaved_and_unknown_layouts() -> None:
     with pytest.raises(wire.Fallback):
         codec._fast_decode(odd)
     assert_scenarios_equal(decode_scenario(odd), decode_scenario_generic(odd))
+
+
+def test_kernels_compile_where_no_cache_folder_is_writable(womd_sample_path: Path) -> None:
+    """With no writable cache location numba refuses ``cache=True``; the walkers are then
+    compiled in the process and decode the real scene as before."""
+    code = (
+        "import numba.core.caching as c\n"
+        "c.CacheImpl._locator_classes = []\n"  # what numba sees when nothing is writable
+        "from womd_io import iter_records, wire_jit\n"
+        "from womd_io.codec import _fast_decode\n"
+        "assert type(wire_jit.track_states._cache).__name__ == 'NullCache'\n"
+        "(rec,) = iter_records(sys.argv[1])\n"
+        "scn, cols = _fast_decode(rec.payload)\n"
+        "print(scn.tracks.valid.shape, cols.points.shape)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", "import sys\n" + code, str(womd_sample_path)],
+        capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    assert out.stdout.strip() == "(83, 91) (19636, 3)"

@@ -19,6 +19,7 @@ Wire format: https://protobuf.dev/programming-guides/encoding/ ; field numbers:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -48,11 +49,27 @@ _F4V = types.Array(types.float32, 1, "A", readonly=True)
 _IDX = types.int64[:]  # message starts / ends
 _I64, _U64, _I32, _I8 = types.int64[::1], types.uint64[::1], types.int32[::1], types.int8[::1]
 _TOKENS = (_I64, _I64, _I64, _I64, _I64, _U64)  # wire.Tokens columns
+
+
+def _kernel(signature: Any) -> Callable[[Callable[..., Any]], Any]:
+    """``njit(signature, cache=True)``: compiled when this module is imported, loaded from
+    numba's cache after the first time (next to this file, else in ``NUMBA_CACHE_DIR`` or the
+    user's cache folder); compiled anew in each process where no cache folder is writable."""
+
+    def compile_kernel(fn: Callable[..., Any]) -> Any:
+        try:
+            return njit(signature, cache=True)(fn)
+        except RuntimeError:  # numba: "cannot cache function ...: no locator available"
+            return njit(signature)(fn)
+
+    return compile_kernel
+
+
 _WT_VARINT, _WT_I64, _WT_LEN, _WT_I32 = 0, 1, 2, 5
 _M32 = np.uint64(0xFFFFFFFF)
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _varint(buf: Any, p: Any, end: Any) -> tuple[Any, Any]:
     """(value, next offset) of the varint at ``p``; next is -1 when it is longer than 10
     bytes, carries bits beyond 64 or runs past ``end``."""
@@ -70,7 +87,7 @@ def _varint(buf: Any, p: Any, end: Any) -> tuple[Any, Any]:
     return np.uint64(0), -1
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _skip(buf: Any, wt: Any, p: Any, end: Any) -> tuple[Any, Any, Any]:
     """(varint value, value start, value end) of a field of wire type ``wt`` whose value
     starts at ``p``; value end -1 for a malformed field or a group / reserved wire type."""
@@ -89,19 +106,18 @@ def _skip(buf: Any, wt: Any, p: Any, end: Any) -> tuple[Any, Any, Any]:
     return np.uint64(0), p, -1
 
 
-@njit(
+@_kernel(
     types.int64(
         _BUF, _F8V, _F4V, _IDX, _IDX, types.int64, _I64, _I8,
         types.float64[:, ::1], types.float32[:, ::1], types.boolean[::1], types.uint16[::1],
     ),
-    cache=True,
-)  # type: ignore[misc]  # fmt: skip
+)  # fmt: skip
 def track_states(
     buf: Any, d8: Any, d4: Any, ta: Any, tz: Any, t: int,
-    ids: Any, types: Any, f64: Any, f32: Any, valid: Any, present: Any,
+    ids: Any, otypes: Any, f64: Any, f32: Any, valid: Any, present: Any,
 ) -> int:  # fmt: skip
     """Decode the ``Track`` messages ``buf[ta[g]:tz[g]]`` (``[N]``), each with exactly ``t``
-    states, into ``ids`` ``[N]`` (int32 ``id``, field 1), ``types`` ``[N]`` (closed enum
+    states, into ``ids`` ``[N]`` (int32 ``id``, field 1), ``otypes`` ``[N]`` (closed enum
     ``object_type``, field 2, 0-4) and the states (field 3) as rows ``g * t + k``: ``f64``
     ``[3, N*T]`` center_x/y/z (fields 2-4), ``f32`` ``[6, N*T]`` length ... velocity_y (fields
     5-10), ``valid`` (field 11) and ``present`` (bit ``f`` set when field ``f`` was written).
@@ -121,7 +137,7 @@ def track_states(
                 elif v > 4:  # a closed enum value outside it is an unknown field in upb
                     return FALLBACK
                 else:
-                    types[g] = np.int8(v)
+                    otypes[g] = np.int8(v)
             elif key == 0x1A:
                 n, p = _varint(buf, p, z)
                 if p < 0 or k >= t or p + np.int64(n) > z:
@@ -156,7 +172,7 @@ def track_states(
     return OK
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _map_point(buf: Any, d8: Any, q: Any, e: Any, pts: Any, n: Any) -> bool:
     """Decode the MapPoint ``buf[q:e]`` (x, y, z doubles with one-byte tags, fields 1-3,
     absent 0, the last value wins) into ``pts[:, n]``; False for any other field."""
@@ -176,10 +192,9 @@ def _map_point(buf: Any, d8: Any, q: Any, e: Any, pts: Any, n: Any) -> bool:
     return True
 
 
-@njit(
+@_kernel(
     types.UniTuple(types.int64, 2)(_BUF, _F8V, _IDX, _IDX, _I32, _I64, _I8, types.float64[:, ::1]),
-    cache=True,
-)  # type: ignore[misc]
+)
 def lane_states(
     buf: Any, d8: Any, da: Any, dz: Any, step: Any, lane: Any, state: Any, stop: Any
 ) -> tuple[int, int]:
@@ -232,7 +247,7 @@ _LANE, _ROAD_LINE, _ROAD_EDGE, _STOP_SIGN = 3, 4, 5, 7
 _LANE_TYPE_MAX, _ROAD_LINE_MAX, _ROAD_EDGE_MAX = 3, 8, 2  # closed enums (map.proto)
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _list_row(kind: Any, f: Any) -> Any:
     """Row of ``lists`` for a repeated int64 member field, -1 for other fields."""
     if kind == _LANE and (f == 9 or f == 10):
@@ -242,7 +257,7 @@ def _list_row(kind: Any, f: Any) -> Any:
     return -1
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _scalar_field(
     d8: Any, kind: Any, f: Any, wt: Any, v: Any, a: Any, i: Any, speed: Any, codes: Any
 ) -> Any:
@@ -267,7 +282,7 @@ def _scalar_field(
     return 0
 
 
-@njit(cache=True, inline="always")  # type: ignore[misc]
+@njit(inline="always")  # type: ignore[misc]
 def _list_values(
     buf: Any, wt: Any, v: Any, a: Any, e: Any, row: Any, lists: Any, n_list: Any
 ) -> Any:
@@ -293,14 +308,13 @@ def _list_values(
     return 1
 
 
-@njit(
+@_kernel(
     types.UniTuple(types.int64, 3)(
         _BUF, _F8V, _IDX, _IDX, _IDX, _I64, _I64, _I64, types.float64[:, ::1],
         types.float64[::1], types.int64[:, ::1], types.int64[:, ::1], types.int64[:, ::1],
         _I64, *_TOKENS,
     ),
-    cache=True,
-)  # type: ignore[misc]  # fmt: skip
+)  # fmt: skip
 def map_features(
     buf: Any, d8: Any, fa: Any, fz: Any, points_field: Any,
     ids: Any, kinds: Any, counts: Any, pts: Any,
@@ -385,7 +399,7 @@ def map_features(
     return OK, np_, nt
 
 
-@njit(types.UniTuple(types.int64, 2)(_BUF, _IDX, _IDX, *_TOKENS), cache=True)  # type: ignore[misc]
+@_kernel(types.UniTuple(types.int64, 2)(_BUF, _IDX, _IDX, *_TOKENS))
 def walk_messages(
     buf: Any, starts: Any, ends: Any,
     t_msg: Any, t_fnum: Any, t_wt: Any, t_start: Any, t_end: Any, t_val: Any,
