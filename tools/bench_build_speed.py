@@ -22,8 +22,10 @@ With ``--own-parquet`` each version reads the Parquet that its own ``womd_io`` c
 pipeline as each version ships it: e.g. zstd files before, LZ4 + byte-stream-split files
 after) instead of one dataset converted by this checkout.
 
-Lowest of the runs, per scene. Each run also hashes the cache's Arrow shards: both versions must
-write identical bytes (the tool fails otherwise), and it reports cache bytes / TFRecord bytes.
+Lowest of the runs, per scene. Each run also hashes the graphs in the cache's Arrow shards
+(their columns, without the schema metadata, which records the cache version and layout): both
+versions must write identical graphs (the tool fails otherwise), and it reports cache bytes /
+TFRecord bytes.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ REPO = Path(__file__).resolve().parent.parent
 CHILD = """
 import hashlib, json, sys, time
 from pathlib import Path
+import pyarrow as pa
 from scenegraph.cache import build_cache
 from scenegraph.config import GraphConfig
 import scenegraph
@@ -60,10 +63,17 @@ c = time.process_time()
 cache = build_cache(pq, out / "second", GraphConfig.preset("paper"), workers=1)
 cpu = time.process_time() - c
 shards = sorted(cache.glob("*.arrow"))
+def content(path):  # the graphs, not the schema's version / layout metadata
+    t = pa.ipc.open_file(path).read_all()
+    t = t.cast(pa.schema([f.remove_metadata() for f in t.schema]))
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, t.schema) as w:
+        w.write_table(t)
+    return hashlib.sha256(sink.getvalue()).hexdigest()
 print(json.dumps({
     "cpu_s": cpu,
     "first_cpu_s": first_cpu,
-    "sha256": [hashlib.sha256(p.read_bytes()).hexdigest() for p in shards],
+    "sha256": [content(p) for p in shards],
     "cache_bytes": sum(p.stat().st_size for p in shards),
     "module": scenegraph.__file__,
 }))
