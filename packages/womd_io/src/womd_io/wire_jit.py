@@ -1,4 +1,5 @@
-"""Compiled walkers of the protobuf wire format for the two bulky parts of a scene.
+"""Compiled walkers of the protobuf wire format of a WOMD scene (track states, lane states,
+map features, and any messages as tokens).
 
 About 7,500 ``ObjectState`` and 20,000 ``MapPoint`` sub-messages make up nine tenths of a
 serialized WOMD scene. Vectorized numpy readers of them spend their time in array passes
@@ -6,12 +7,15 @@ and per-call overhead (docs/benchmarks.md, "Conversion with compiled walkers"); 
 visits each byte once does the same work several times faster. The loops are compiled by
 numba (``cache=True``: compiled once per installation, then loaded from numba's cache).
 
-Every kernel returns a status: :data:`OK`, or :data:`FALLBACK` for anything outside the
-layouts it reads exactly as upb does (an unexpected field or wire type, a malformed or
-overlong varint, a field running past its message, a state count other than the number of
-timestamps, several ``feature_data`` members, several stop-sign positions). The caller then
-raises :class:`womd_io.wire.Fallback` and the reference decoder reads the scene, so results
-are identical whichever path runs (tests compare them field by field).
+Every kernel returns a status: :data:`OK`; :data:`FULL` when an output array the caller sized
+by a guess is too short (the caller retries at the bound, :func:`capacities`); or
+:data:`FALLBACK` for anything outside the layouts it reads exactly as upb does (an unexpected
+field or wire type, a malformed or overlong varint, a field running past its message, a state
+count other than the number of timestamps, several ``feature_data`` members, several
+stop-sign positions, a closed enum value outside its range). The caller then raises
+:class:`womd_io.wire.Fallback` and the reference decoder reads the scene, so results are
+identical whichever path runs (tests compare them field by field). The buffer is always the
+read-only ``np.frombuffer`` of the serialized bytes.
 
 Wire format: https://protobuf.dev/programming-guides/encoding/ ; field numbers:
 ``womd_io/proto/scenario.proto`` and ``map.proto`` (see :mod:`womd_io.proto_fields`).
