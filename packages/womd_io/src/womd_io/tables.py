@@ -50,19 +50,13 @@ __all__ = [
 ]
 
 
-def _required_type(typ: pa.DataType) -> pa.DataType:
+def _nullability(typ: pa.DataType, nullable: bool) -> pa.DataType:
+    """``typ`` with every list item and struct field nullable or not."""
     if pa.types.is_list(typ):
-        return pa.list_(pa.field(typ.value_field.name, _required_type(typ.value_type), False))
+        item = typ.value_field
+        return pa.list_(pa.field(item.name, _nullability(item.type, nullable), nullable))
     if pa.types.is_struct(typ):
-        return pa.struct([pa.field(f.name, _required_type(f.type), False) for f in typ])
-    return typ
-
-
-def _nullable_type(typ: pa.DataType) -> pa.DataType:
-    if pa.types.is_list(typ):
-        return pa.list_(pa.field(typ.value_field.name, _nullable_type(typ.value_type)))
-    if pa.types.is_struct(typ):
-        return pa.struct([pa.field(f.name, _nullable_type(f.type)) for f in typ])
+        return pa.struct([pa.field(f.name, _nullability(f.type, nullable), nullable) for f in typ])
     return typ
 
 
@@ -70,14 +64,14 @@ def required(schema: pa.Schema) -> pa.Schema:
     """``schema`` with every column, list item and struct field non-nullable: no value of a
     converted scene is ever null, and required columns spare Parquet's definition levels
     (a fifth of the write time; docs/benchmarks.md, "Conversion with compiled walkers")."""
-    return pa.schema([pa.field(f.name, _required_type(f.type), False) for f in schema])
+    return pa.schema([pa.field(f.name, _nullability(f.type, False), False) for f in schema])
 
 
 def nullable(schema: pa.Schema) -> pa.Schema:
     """``schema`` with everything nullable: the types Arrow's builders give, and the
     declaration of files of schema version 2 written before the tables became required
     (read alike: the values are the same)."""
-    return pa.schema([pa.field(f.name, _nullable_type(f.type)) for f in schema])
+    return pa.schema([pa.field(f.name, _nullability(f.type, True)) for f in schema])
 
 
 BOUNDARY_TYPE = pa.struct(

@@ -110,6 +110,18 @@ def _skip(buf: Any, wt: Any, p: Any, end: Any) -> tuple[Any, Any, Any]:
     return np.uint64(0), p, -1
 
 
+@njit(inline="always")  # type: ignore[misc]
+def _field(buf: Any, p: Any, end: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """(field number, wire type, varint value, value start, value end) of the field whose key
+    is at ``p``; value end -1 for a malformed field or field number 0."""
+    key, p = _varint(buf, p, end)
+    if p < 0 or key >> np.uint64(3) == 0:
+        return np.int64(0), np.int64(0), np.uint64(0), np.int64(0), np.int64(-1)
+    f, wt = np.int64(key >> np.uint64(3)), np.int64(key & np.uint64(7))
+    v, a, q = _skip(buf, wt, p, end)
+    return f, wt, v, np.int64(a), np.int64(q)
+
+
 @_kernel(
     types.int64(
         _BUF, _F8V, _F4V, _IDX, _IDX, types.int64, _I64, _I8,
@@ -345,11 +357,7 @@ def map_features(
         sa: Any = 0
         sz: Any = 0
         while p < z:
-            key, p = _varint(buf, p, z)
-            if p < 0 or key >> np.uint64(3) == 0:
-                return FALLBACK, 0, 0
-            f, wt = np.int64(key >> np.uint64(3)), np.int64(key & np.uint64(7))
-            v, a, p = _skip(buf, wt, p, z)
+            f, wt, v, a, p = _field(buf, p, z)
             if p < 0:
                 return FALLBACK, 0, 0
             is_member = f < points_field.shape[0] and points_field[f] > 0
@@ -366,11 +374,7 @@ def map_features(
         single = kind == _STOP_SIGN  # a stop sign's position is one MapPoint, not a list
         p, c = sa, 0
         while p < sz:
-            key, p = _varint(buf, p, sz)
-            if p < 0 or key >> np.uint64(3) == 0:
-                return FALLBACK, 0, 0
-            f, wt = np.int64(key >> np.uint64(3)), np.int64(key & np.uint64(7))
-            v, a, p = _skip(buf, wt, p, sz)
+            f, wt, v, a, p = _field(buf, p, sz)
             if p < 0:
                 return FALLBACK, 0, 0
             row = _list_row(kind, f)
@@ -415,11 +419,7 @@ def walk_messages(
     for m in range(starts.shape[0]):
         p, z = starts[m], ends[m]
         while p < z:
-            key, p = _varint(buf, p, z)
-            if p < 0 or key >> np.uint64(3) == 0:
-                return FALLBACK, 0
-            f, wt = np.int64(key >> np.uint64(3)), np.int64(key & np.uint64(7))
-            v, a, p = _skip(buf, wt, p, z)
+            f, wt, v, a, p = _field(buf, p, z)
             if p < 0:
                 return FALLBACK, 0
             if nt >= t_msg.shape[0]:
