@@ -105,8 +105,9 @@ def _without(graphs: list[Any], relation: str) -> list[Any]:
     for g in graphs:
         r = g.relations[relation]
         empty = Relation(
-            r.src, r.dst, np.zeros_like(r.indptr), r.indices[:0], r.kind[:0], r.attr[:0]
-        )
+            r.src, r.dst, np.zeros_like(r.indptr), r.indices[:0], spec=r.spec,
+            **{name: a[:0] for name, a in r.arrays.items()},
+        )  # fmt: skip
         out.append(dataclasses.replace(g, relations={**g.relations, relation: empty}))
     return out
 

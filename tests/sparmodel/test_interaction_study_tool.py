@@ -1,0 +1,60 @@
+"""``tools/interaction_study.py``'s message removal (``_without``): the graph keeps every node and
+every other relation, the removed relation has no edge, and the model accepts the result (a
+stage with no incoming edge passes its input on). Guards the tool against changes of the
+:class:`scenegraph.graph.Relation` constructor (it broke once when the edge fields became
+keyword arrays)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import torch
+from scenegraph import GraphConfig, build_scene_graph
+from sparmodel import ModelConfig, SparSceneModel
+from sparmodel.batch import GraphBatch
+from womd_io import ProbeConfig, generate_probe
+
+TOOLS = Path(__file__).resolve().parents[2] / "tools"
+
+
+def _study_tool() -> ModuleType:
+    if str(TOOLS) not in sys.path:
+        sys.path.insert(0, str(TOOLS))
+    spec = importlib.util.spec_from_file_location(
+        "interaction_study", TOOLS / "interaction_study.py"
+    )
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_without_removes_exactly_one_relation_and_the_model_runs() -> None:
+    tool = _study_tool()
+    probe = generate_probe(0, ProbeConfig.preset("queue"), 0)
+    g = build_scene_graph(probe.scenario, GraphConfig.preset("paper"))
+    assert g.relations["A2A"].num_edges > 0
+    (cut,) = tool._without([g], "A2A")
+    a2a = cut.relations["A2A"]
+    assert a2a.num_edges == 0 and a2a.num_dst == g.relations["A2A"].num_dst
+    assert a2a.spec == g.relations["A2A"].spec
+    assert {k: v.shape[1:] for k, v in a2a.arrays.items()} == {
+        k: v.shape[1:] for k, v in g.relations["A2A"].arrays.items()
+    }
+    for name, rel in g.relations.items():
+        if name != "A2A":
+            assert cut.relations[name] is rel
+    torch.manual_seed(0)
+    model = SparSceneModel(ModelConfig.preset("tiny", variant="full")).eval()
+    with torch.no_grad():
+        full = model(GraphBatch.from_graph(g)).trajectories
+        no_a2a = model(GraphBatch.from_graph(cut)).trajectories
+        # with A2A removed the third feature block equals the second (the stage passes on)
+        h = model.encode(GraphBatch.from_graph(cut))
+    hid = model.config.hidden
+    np.testing.assert_array_equal(h[:, hid : 2 * hid].numpy(), h[:, 2 * hid :].numpy())
+    assert not torch.equal(full, no_a2a)
