@@ -64,10 +64,30 @@ _DATA: dict[str, Any] = {}
 # --------------------------------------------------------------------------- data
 
 
+def probe_config(family: str, items: list[str]) -> Any:
+    """The family's preset with ``--probe FIELD=VALUE`` overrides (ints, floats or
+    comma-separated pairs of them, e.g. ``distractors=0,0``)."""
+    from womd_io import ProbeConfig
+
+    cfg = ProbeConfig.preset(family)
+    fields = {f.name for f in dataclasses.fields(ProbeConfig)} - {"family"}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(f"--probe {item!r}: expected FIELD=VALUE with a ProbeConfig field")
+        old = getattr(cfg, key)
+        if isinstance(old, tuple):
+            out[key] = tuple(type(o)(v) for o, v in zip(old, value.split(","), strict=True))
+        else:
+            out[key] = type(old)(value)
+    return dataclasses.replace(cfg, **out) if out else cfg
+
+
 def build_split(args: argparse.Namespace) -> dict[str, Any]:
     """Scenarios, graphs and the group of every scene, training and held-out."""
     from scenegraph import GraphConfig, build_scene_graph
-    from womd_io import ProbeConfig, SynthConfig, generate_probe, generate_scenario
+    from womd_io import SynthConfig, generate_probe, generate_scenario
 
     gcfg = GraphConfig.preset("paper")
     small = SynthConfig.preset("small")
@@ -82,7 +102,7 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
             groups.append("normal")
             probes.append(None)
         for fam in args.families:
-            cfg = ProbeConfig.preset(fam)
+            cfg = probe_config(fam, getattr(args, "probe", None) or [])
             for i in range(n_probe):
                 p = generate_probe(seed, cfg, i)
                 scns.append(p.scenario)
@@ -240,14 +260,14 @@ def attribution(model: Any, part: dict[str, Any]) -> dict[str, dict[str, float]]
     return out
 
 
-def oracle_and_cv(part: dict[str, Any]) -> dict[str, Any]:
+def oracle_and_cv(part: dict[str, Any], probe: list[str] | None = None) -> dict[str, Any]:
     """Constant velocity per group, and each probe family's oracle (one mode)."""
     from sparmodel import STEPS_10HZ, Predictions, constant_velocity_predictions
-    from womd_io import ProbeConfig, probe_oracle
+    from womd_io import probe_oracle
 
     cv = score(constant_velocity_predictions(part["scenarios"]), part)
     rows = [(p, s) for p, s in zip(part["probes"], part["scenarios"], strict=True) if p]
-    traj = np.stack([probe_oracle(p, ProbeConfig.preset(p.family.value)) for p, _ in rows])
+    traj = np.stack([probe_oracle(p, probe_config(p.family.value, probe or [])) for p, _ in rows])
     oracle = Predictions(
         scenario_id=tuple(s.scenario_id for _, s in rows),
         object_id=np.array([s.tracks.object_id[p.ego] for p, s in rows], np.int64),
@@ -411,6 +431,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES),
                     help="probe families in the split (e.g. one family alone, with "
                     "--train-normal 0 --heldout-normal 0)")  # fmt: skip
+    ap.add_argument("--probe", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="ProbeConfig overrides of every family's preset (diagnostics, e.g. "
+                    "distractors=0,0: no vehicles besides the ego, the key agent and the SDC)")  # fmt: skip
     ap.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     ap.add_argument("--out", type=Path, default=Path("docs/results_interaction/study.json"))
     ap.add_argument("--markdown", action="store_true", help="print the result tables")
@@ -425,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
              "heldout_probes", "data_seed", "steps", "batch_scenes", "lr", "preset")}  # fmt: skip
     if args.families != list(FAMILIES):
         setup["families"] = args.families
+    if args.probe:
+        setup["probe"] = args.probe
     overrides = parse_overrides(args.model)
     for run in args.runs:
         _model_config(run, args.preset, overrides)  # a bad run name fails before any work
@@ -441,7 +466,7 @@ def main(argv: list[str] | None = None) -> int:
     _DATA.update(build_split(args))
     print(f"data + graphs: {time.perf_counter() - t0:.0f} s", flush=True)
     if data.get("reference") is None:
-        data["reference"] = oracle_and_cv(_DATA["heldout"])
+        data["reference"] = oracle_and_cv(_DATA["heldout"], args.probe)
         save_json(args.out, data)
     # the three variants first (seed by seed), the decoder option last
     variants = [r for r in args.runs if ":" not in r]

@@ -12,6 +12,7 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+import pytest
 import torch
 from scenegraph import GraphConfig, build_scene_graph
 from sparmodel import ModelConfig, SparSceneModel
@@ -58,3 +59,16 @@ def test_without_removes_exactly_one_relation_and_the_model_runs() -> None:
     hid = model.config.hidden
     np.testing.assert_array_equal(h[:, hid : 2 * hid].numpy(), h[:, 2 * hid :].numpy())
     assert not torch.equal(full, no_a2a)
+
+
+def test_probe_overrides_change_the_preset_and_reject_unknown_fields() -> None:
+    tool = _study_tool()
+    cfg = tool.probe_config("queue", ["distractors=0,0", "interact_probability=1"])
+    assert cfg.distractors == (0, 0) and cfg.interact_probability == 1.0
+    assert cfg.ego_speed == ProbeConfig.preset("queue").ego_speed
+    assert tool.probe_config("yield", []) == ProbeConfig.preset("yield")
+    probe = generate_probe(0, cfg, 3)
+    # ego, key agent and SDC only
+    assert probe.scenario.tracks.object_id.shape[0] == 3
+    with pytest.raises(SystemExit, match="ProbeConfig field"):
+        tool.probe_config("queue", ["family=yield"])
