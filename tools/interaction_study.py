@@ -26,12 +26,16 @@ Runs execute ``--jobs`` at a time in forked worker processes (one torch thread e
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
 atomic), and a rerun skips the runs already there.
 
-Example (what docs/results.md reports)::
+Example (what docs/results.md reports; the third round at 1,600 and 4,000 steps)::
 
-    uv run python tools/interaction_study.py --steps 400 --train-normal 40 --train-probes 400 \\
-        --seeds 0 1 2 --jobs 3 --out docs/results_interaction/study2.json --markdown
-    uv run python tools/interaction_study.py --out docs/results_interaction/study2.json \\
+    uv run python tools/interaction_study.py --steps 4000 --train-normal 40 --train-probes 400 \\
+        --seeds 0 1 2 --jobs 2 --out docs/results_interaction/study3_4000steps.json --markdown
+
+    uv run python tools/interaction_study.py --out docs/results_interaction/study3_4000steps.json \\
         --only-markdown
+
+``--probe FIELD=VALUE`` changes every family's preset (diagnostics; e.g. ``distractors=0,0``
+leaves the ego, the key agent and the SDC, so the ego hears two agents instead of 3-6).
 """
 
 from __future__ import annotations
