@@ -70,9 +70,14 @@ def cache_schema(cfg: GraphConfig, schema: GraphSchema = SCHEMA) -> pa.Schema:
     return pa.schema(cols, metadata=meta)
 
 
-def _list(values: np.ndarray, vtype: pa.DataType) -> pa.Array:
-    flat = pa.array(np.ascontiguousarray(values).reshape(-1), type=vtype)
-    return pa.ListArray.from_arrays(pa.array([0, len(flat)], pa.int32()), flat)
+def _single_rows(columns: list[tuple[np.ndarray, pa.DataType]]) -> list[pa.Array]:
+    """One single-row list array per ``(values, type)``; their ``[0, n]`` offsets are slices
+    of one array (an offsets array per column costs more than the column's values)."""
+    flats = [pa.array(np.ascontiguousarray(v).reshape(-1), type=t) for v, t in columns]
+    ends = np.zeros((len(flats), 2), np.int32)
+    ends[:, 1] = [len(f) for f in flats]
+    offsets = pa.array(ends.reshape(-1))
+    return [pa.ListArray.from_arrays(offsets.slice(2 * k, 2), f) for k, f in enumerate(flats)]
 
 
 def _owner_arrays(g: SceneGraph, owner: str, f: Field) -> np.ndarray:
@@ -100,9 +105,15 @@ def graph_to_batch(
         pa.array([g.agents.num_nodes], pa.int32()),
         pa.array([g.lanes.num_nodes], pa.int32()),
     ]
-    for _, owner, f, _ in layout.columns():
-        values = _owner_arrays(g, owner, f).astype(f.storage_dtype, copy=False)
-        cols.append(_list(values, pa.from_numpy_dtype(f.storage_dtype)))
+    cols += _single_rows(
+        [
+            (
+                _owner_arrays(g, owner, f).astype(f.storage_dtype, copy=False),
+                pa.from_numpy_dtype(f.storage_dtype),
+            )
+            for _, owner, f, _ in layout.columns()
+        ]
+    )
     return pa.RecordBatch.from_arrays(cols, schema=schema)
 
 
