@@ -182,7 +182,9 @@ class _MapGroup:
         self.point_off, xs = _lists(col["x"])
         x, y = _np(xs), _np(_lists(col["y"])[1])
         z = _np(_lists(col["z"])[1]) if "z" in mf.column_names else np.zeros_like(x)
-        self.points = np.stack([x, y, z], axis=1)
+        # interleaved per scene in scene(): one [P, 3] array for the whole row group is
+        # megabytes of fresh (huge) pages to fault in and zero, a scene's is a few hundred kB
+        self.xyz = (x, y, z)
         self.entry = _Ragged.ints(col["entry_lanes"])
         self.exit = _Ragged.ints(col["exit_lanes"])
         self.controlled = _Ragged.ints(col["controlled_lanes"])
@@ -203,7 +205,7 @@ class _MapGroup:
             ids=s["feature_id"][a:z].astype(np.int64, copy=False),
             kinds=s["kind"][a:z],
             point_offsets=po - po[0],
-            points=self.points[po[0] : po[-1]],
+            points=np.stack([c[po[0] : po[-1]] for c in self.xyz], axis=1),
             lane_type=s["lane_type"][a:z],
             speed_limit_mph=s["speed_limit_mph"][a:z],
             interpolating=s["interpolating"][a:z],
