@@ -108,6 +108,41 @@ class MapColumns:
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
+    @staticmethod
+    def assemble(
+        heads: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        scalars: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        lists: Sequence[tuple[np.ndarray, ...]],
+        neighbors: Sequence[NeighborColumns],
+        boundaries: Sequence[tuple[np.ndarray, ...]],
+    ) -> MapColumns:
+        """From grouped columns: ``heads`` (ids, kinds, point offsets, points), ``scalars``
+        (lane type, speed limit, interpolating, line type), ``lists`` (offsets, values) of
+        entry, exit and controlled lanes, left / right ``neighbors`` and ``boundaries``."""
+        (ids, kinds, point_offsets, points), (lane_type, speed, interp, line_type) = heads, scalars
+        return MapColumns(
+            ids=ids,
+            kinds=kinds,
+            point_offsets=point_offsets,
+            points=points,
+            lane_type=lane_type,
+            speed_limit_mph=speed,
+            interpolating=interp,
+            line_type=line_type,
+            entry_offsets=lists[0][0],
+            entry_lanes=lists[0][1],
+            exit_offsets=lists[1][0],
+            exit_lanes=lists[1][1],
+            controlled_offsets=lists[2][0],
+            controlled_lanes=lists[2][1],
+            left_neighbors=neighbors[0],
+            right_neighbors=neighbors[1],
+            left_boundary_offsets=boundaries[0][0],
+            left_boundaries=boundaries[0][1],
+            right_boundary_offsets=boundaries[1][0],
+            right_boundaries=boundaries[1][1],
+        )
+
     def to_features(self) -> tuple[MapFeature, ...]:
         """The :class:`MapFeature` objects."""
         out = []
@@ -253,25 +288,10 @@ class _Builder:
             )
             for s in (0, 1)
         ]
-        return MapColumns(
-            ids=ids,
-            kinds=kinds,
-            point_offsets=point_offsets,
-            points=points,
-            lane_type=self.lane_type,
-            speed_limit_mph=self.speed,
-            interpolating=self.interp,
-            line_type=self.line_type,
-            entry_offsets=lists[0][0],
-            entry_lanes=lists[0][1],
-            exit_offsets=lists[1][0],
-            exit_lanes=lists[1][1],
-            controlled_offsets=lists[2][0],
-            controlled_lanes=lists[2][1],
-            left_neighbors=nbs[0],
-            right_neighbors=nbs[1],
-            left_boundary_offsets=brs[0][0],
-            left_boundaries=brs[0][1],
-            right_boundary_offsets=brs[1][0],
-            right_boundaries=brs[1][1],
+        return MapColumns.assemble(
+            (ids, kinds, point_offsets, points),
+            (self.lane_type, self.speed, self.interp, self.line_type),
+            lists,
+            nbs,
+            brs,
         )

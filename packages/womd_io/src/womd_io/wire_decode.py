@@ -102,6 +102,9 @@ _INT32_FIELDS = {6: "sdc_track_index", 10: "current_time_index"}
 # (field number, wire type) pairs of the known top-level fields that are read
 _READ = {(1, WT_I64), (1, WT_LEN), (4, WT_VARINT), (4, WT_LEN), (5, WT_LEN)}
 _READ |= {(f, WT_LEN) for f in _SPAN_FIELDS} | {(f, WT_VARINT) for f in _INT32_FIELDS}
+_READ_KEYS = np.array(sorted(f * 8 + w for f, w in _READ), np.int64)
+_KNOWN = np.array(sorted(KNOWN_TOP_FIELDS), np.int64)
+_DROPPED = np.array(sorted(DROPPED_TOP_FIELDS), np.int64)
 
 
 def _top_level(b: bytes, buf: np.ndarray) -> _TopLevel:
@@ -109,11 +112,11 @@ def _top_level(b: bytes, buf: np.ndarray) -> _TopLevel:
     walker; a scalar's last occurrence wins, as in upb."""
     tok = wire_jit.message_tokens(buf, np.zeros(1, np.int64), np.array([len(b)], np.int64))
     key = tok.fnum * 8 + tok.wt
-    known = np.isin(tok.fnum, list(KNOWN_TOP_FIELDS))
-    if (known & ~np.isin(key, [f * 8 + w for f, w in _READ])).any():
+    known = np.isin(tok.fnum, _KNOWN)
+    if (known & ~np.isin(key, _READ_KEYS)).any():
         raise Fallback("a known top-level field with another wire type")
     top = _TopLevel()
-    top.has_extra = bool((~known & ~np.isin(tok.fnum, list(DROPPED_TOP_FIELDS))).any())
+    top.has_extra = bool((~known & ~np.isin(tok.fnum, _DROPPED)).any())
     for f, name in _SPAN_FIELDS.items():
         sel = key == f * 8 + WT_LEN
         setattr(top, name, np.stack((tok.start[sel], tok.end[sel]), axis=1))
@@ -196,25 +199,24 @@ def _tracks_to_predict(b: bytes, ttp: _Spans) -> tuple[list[int], list[int]]:
 
 def _decode_signals(buf: np.ndarray, span: _Spans) -> SignalStates:
     """Lane states of all steps by the compiled walker (:func:`womd_io.wire_jit.lane_states`)."""
-    total = int((span[:, 1] - span[:, 0]).sum())
-    # a lane state takes two bytes or more; WOMD writes about 40
-    for cap in wire_jit.capacities(total // 2 + 1, total // 16 + 64):
-        step = np.empty(cap, np.int32)
-        lane = np.empty(cap, np.int64)
-        state = np.empty(cap, np.int8)
-        stop = np.empty((3, cap), np.float64)
-        status, r = wire_jit.lane_states(
-            buf, unaligned(buf, "<f8"), span[:, 0], span[:, 1], step, lane, state, stop
-        )
-        if status != wire_jit.FULL:
-            break
-    if status != wire_jit.OK:
-        raise Fallback("lane state layout outside the compiled walker")
+    d8 = unaligned(buf, "<f8")
+
+    def walk(cap: int) -> tuple[int, tuple[np.ndarray, ...]]:
+        step, lane = np.empty(cap, np.int32), np.empty(cap, np.int64)
+        state, stop = np.empty(cap, np.int8), np.empty((3, cap), np.float64)
+        status, r = wire_jit.lane_states(buf, d8, span[:, 0], span[:, 1], step, lane, state, stop)
+        return status, (step[:r], lane[:r], state[:r], stop[:, :r])
+
+    total = int((span[:, 1] - span[:, 0]).sum())  # a lane state takes two bytes; WOMD ~40
+    step, lane, state, stop = wire_jit.run_sized(
+        walk, total // 2 + 1, total // 16 + 64, "lane state layout outside the compiled walker"
+    )
+    r = step.shape[0]
     if r == 0:
         return SignalStates.empty()
     return SignalStates(
-        step=step[:r].copy(),
-        lane_id=lane[:r].copy(),
-        state=state[:r].copy(),
-        stop_point=np.ascontiguousarray(stop[:, :r].T),
+        step=step.copy(),
+        lane_id=lane.copy(),
+        state=state.copy(),
+        stop_point=np.ascontiguousarray(stop.T),
     )

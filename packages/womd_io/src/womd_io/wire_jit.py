@@ -8,7 +8,7 @@ visits each byte once does the same work several times faster. The loops are com
 numba (``cache=True``: compiled once per installation, then loaded from numba's cache).
 
 Every kernel returns a status: :data:`OK`; :data:`FULL` when an output array the caller sized
-by a guess is too short (the caller retries at the bound, :func:`capacities`); or
+by a guess is too short (the caller retries at the bound, :func:`run_sized`); or
 :data:`FALLBACK` for anything outside the layouts it reads exactly as upb does (an unexpected
 field or wire type, a malformed or overlong varint, a field running past its message, a state
 count other than the number of timestamps, several ``feature_data`` members, several
@@ -24,18 +24,21 @@ Wire format: https://protobuf.dev/programming-guides/encoding/ ; field numbers:
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numba import njit, types
 
 from womd_io.wire import Fallback, Tokens
 
+_R = TypeVar("_R")
+
 __all__ = [
     "OK",
     "FALLBACK",
     "FULL",
     "capacities",
+    "run_sized",
     "track_states",
     "lane_states",
     "map_features",
@@ -437,6 +440,19 @@ def capacities(bound: int, guess: int) -> tuple[int, ...]:
     return (guess, bound) if guess < bound else (bound,)
 
 
+def run_sized(walk: Callable[[int], tuple[int, _R]], bound: int, guess: int, what: str) -> _R:
+    """``walk(cap)`` (allocate outputs for ``cap`` entries, run a kernel, return its status
+    and the outputs) at each of :func:`capacities`, until it is not :data:`FULL`; the outputs,
+    or :class:`womd_io.wire.Fallback` (``what``) when the kernel gave up."""
+    for cap in capacities(bound, guess):
+        status, out = walk(cap)
+        if status != FULL:
+            break
+    if status != OK:
+        raise Fallback(what)
+    return out
+
+
 def token_columns(cap: int) -> tuple[np.ndarray, ...]:
     """Empty columns of :class:`womd_io.wire.Tokens` (message, field, wire type, start, end,
     value) for up to ``cap`` tokens, for the walkers to fill."""
@@ -447,12 +463,13 @@ def message_tokens(buf: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> Tok
     """Every field of the messages ``buf[starts[m]:ends[m]]`` (``[M]``) as
     :class:`womd_io.wire.Tokens`, by :func:`walk_messages`; raises
     :class:`womd_io.wire.Fallback` on a malformed field."""
-    total = int((ends - starts).sum())
-    for cap in capacities(total // 2 + 1, total // 64 + 256):  # a field takes two bytes or more
+
+    def walk(cap: int) -> tuple[int, Tokens]:
         cols = token_columns(cap)
         status, n = walk_messages(buf, starts, ends, *cols)
-        if status != FULL:
-            break
-    if status != OK:
-        raise Fallback("a field is malformed or runs past its message")
-    return Tokens(*(c[:n] for c in cols))
+        return status, Tokens(*(c[:n] for c in cols))
+
+    total = int((ends - starts).sum())  # a field takes two bytes or more
+    return run_sized(
+        walk, total // 2 + 1, total // 64 + 256, "a field is malformed or runs past its message"
+    )

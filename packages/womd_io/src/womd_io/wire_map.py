@@ -40,17 +40,20 @@ def decode_features(buf: np.ndarray, span: np.ndarray) -> MapColumns:
     tokens it leaves, tokenized in turn, with a few numpy steps over all features (never one
     Python object per feature). ``span``: ``[F, 2]`` byte spans of the ``MapFeature``s."""
     nf = span.shape[0]
-    nbytes = buf.shape[0]
-    # a point, a token or a list value takes a byte or more; WOMD writes 29 per point
-    for cap in wire_jit.capacities(nbytes + 1, nbytes // 16 + 256):
+    d8 = unaligned(buf, "<f8")
+
+    def walk(cap: int) -> tuple[int, tuple[_FeatureArrays, int, int]]:
         out = _FeatureArrays(nf, cap)
         status, n_pts, n_tok = wire_jit.map_features(
-            buf, unaligned(buf, "<f8"), span[:, 0], span[:, 1], _POINTS_FIELD, *out.arrays()
+            buf, d8, span[:, 0], span[:, 1], _POINTS_FIELD, *out.arrays()
         )
-        if status != wire_jit.FULL:
-            break
-    if status != wire_jit.OK:
-        raise Fallback("map feature layout outside the compiled walker")
+        return status, (out, n_pts, n_tok)
+
+    # a point, a token or a list value takes a byte or more; WOMD writes 29 per point
+    nbytes = buf.shape[0]
+    out, n_pts, n_tok = wire_jit.run_sized(
+        walk, nbytes + 1, nbytes // 16 + 256, "map feature layout outside the compiled walker"
+    )
     tok = wire.Tokens(*(c[:n_tok] for c in out.tokens))
     lane_tok = out.kinds[tok.msg] == _LANE
     fields = {name: np.flatnonzero(lane_tok & (tok.fnum == f)) for f, name in _LINK_FIELDS.items()}
@@ -58,27 +61,22 @@ def decode_features(buf: np.ndarray, span: np.ndarray) -> MapColumns:
     lists = [
         (offsets_of(out.list_counts[r]), out.lists[r, : out.n_list[r]].copy()) for r in range(3)
     ]
-    return MapColumns(
-        ids=out.ids,
-        kinds=out.kinds.astype(np.int8),
-        point_offsets=offsets_of(out.counts),
-        points=out.pts[:, :n_pts].T,  # column-major [P, 3]: x, y, z contiguous
-        lane_type=out.codes[0].astype(np.int8),
-        speed_limit_mph=out.speed,
-        interpolating=out.codes[1].astype(bool),
-        line_type=out.codes[2].astype(np.int8),
-        entry_offsets=lists[0][0],
-        entry_lanes=lists[0][1],
-        exit_offsets=lists[1][0],
-        exit_lanes=lists[1][1],
-        controlled_offsets=lists[2][0],
-        controlled_lanes=lists[2][1],
-        left_neighbors=left_nb,
-        right_neighbors=right_nb,
-        left_boundary_offsets=left_b[0],
-        left_boundaries=left_b[1],
-        right_boundary_offsets=right_b[0],
-        right_boundaries=right_b[1],
+    return MapColumns.assemble(
+        (
+            out.ids,
+            out.kinds.astype(np.int8),
+            offsets_of(out.counts),
+            out.pts[:, :n_pts].T,  # column-major [P, 3]: x, y, z contiguous
+        ),
+        (
+            out.codes[0].astype(np.int8),
+            out.speed,
+            out.codes[1].astype(bool),
+            out.codes[2].astype(np.int8),
+        ),
+        lists,
+        (left_nb, right_nb),
+        (left_b, right_b),
     )
 
 
