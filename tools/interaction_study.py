@@ -2,7 +2,7 @@
 
 Trains ``full``, ``AL+G12`` and ``AL+G2`` (by default with the Bezier decoder and mode scores,
 ``--model``; run names may add options, e.g. ``full:mlp`` or ``full:positions``, see
-``RUN_OPTIONS``) for the same number of optimiser steps over ``--seeds`` on one mix of normal
+``RUN_OPTIONS``, or change the training graphs: ``full:a2a_half``, ``TRAIN_OPTIONS``) for the same number of optimiser steps over ``--seeds`` on one mix of normal
 synthetic scenes (``womd_io.synthetic``, ``small`` preset) and interaction probes
 (``womd_io.synthetic.probes``: queue, yield, crosswalk, occluded leader), then scores the
 held-out scenes (other seed streams) per family and overall with the WOMD metrics
@@ -26,12 +26,18 @@ Runs execute ``--jobs`` at a time in forked worker processes (one torch thread e
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
 atomic), and a rerun skips the runs already there.
 
-Example (what docs/results.md reports; the third round at 1,600 and 4,000 steps)::
+Examples (what docs/results.md reports; the fourth round: 400 normal training scenes, and
+yield probes alone)::
 
-    uv run python tools/interaction_study.py --steps 4000 --train-normal 40 --train-probes 400 \\
-        --seeds 0 1 2 --jobs 2 --out docs/results_interaction/study3_4000steps.json --markdown
+    uv run python tools/interaction_study.py --steps 4000 --train-normal 400 --train-probes 400 \\
+        --heldout-normal 80 --heldout-probes 100 --seeds 0 1 2 --jobs 2 \\
+        --out docs/results_interaction/study4_normal400.json --markdown
 
-    uv run python tools/interaction_study.py --out docs/results_interaction/study3_4000steps.json \\
+    uv run python tools/interaction_study.py --families yield --train-normal 0 --heldout-normal 0 \\
+        --train-probes 1600 --heldout-probes 100 --steps 4000 --seeds 0 1 2 --jobs 2 \\
+        --out docs/results_interaction/yield_only_4000steps.json --markdown
+
+    uv run python tools/interaction_study.py --out docs/results_interaction/study4_normal400.json \\
         --only-markdown
 
 ``--probe FIELD=VALUE`` changes every family's preset (diagnostics; e.g. ``distractors=0,0``
@@ -100,7 +106,9 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
         ("train", args.data_seed, args.train_normal, args.train_probes),
         ("heldout", args.data_seed + 1000, args.heldout_normal, args.heldout_probes),
     ):
-        scns, groups, probes = [], [], []
+        scns: list[Any] = []
+        groups: list[str] = []
+        probes: list[Any] = []
         for i in range(n_normal):
             scns.append(generate_scenario(seed, small, index=i))
             groups.append("normal")
@@ -302,6 +310,12 @@ RUN_OPTIONS: dict[str, dict[str, Any]] = {
 }
 
 
+#: run-name options that change the training graphs, not the model: ``full:a2a_half`` trains on
+#: graphs whose A2A edges are removed from every other training scene (a fixed half of each
+#: family), so that the same-lane agents of those scenes reach the ego through TiL only
+TRAIN_OPTIONS = ("a2a_half",)
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["message=mlp", "mode_scores=true"]`` -> ModelConfig overrides (typed by the field)."""
     import dataclasses as dc
@@ -332,8 +346,17 @@ def _model_fields(run: str, overrides: dict[str, Any]) -> tuple[str, dict[str, A
     variant, _, opts = run.partition(":")
     fields = dict(overrides)
     for opt in filter(None, opts.split("+")):
-        fields.update(RUN_OPTIONS[opt])
+        if opt not in TRAIN_OPTIONS:
+            fields.update(RUN_OPTIONS[opt])
     return variant, fields
+
+
+def training_graphs(run: str, graphs: list[Any]) -> list[Any]:
+    """The training graphs of ``run``: as built, or with :data:`TRAIN_OPTIONS` applied."""
+    if "a2a_half" not in run.partition(":")[2].split("+"):
+        return graphs
+    cut = _without(graphs[1::2], "A2A")
+    return [cut[i // 2] if i % 2 else g for i, g in enumerate(graphs)]
 
 
 def _model_config(run: str, preset: str, overrides: dict[str, Any]) -> Any:
@@ -360,7 +383,8 @@ def _train(
             "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
             max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
         )  # fmt: skip
-        model = train(cfg, SceneDataset(_DATA["train"]["graphs"]), on_step=hist.on_step).model
+        graphs = training_graphs(run, _DATA["train"]["graphs"])
+        model = train(cfg, SceneDataset(graphs), on_step=hist.on_step).model
     return model.eval(), hist
 
 
@@ -426,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=list(RUNS),
         help="VARIANT[:OPTION[+OPTION]] with options "
-        + ", ".join(RUN_OPTIONS)
+        + ", ".join((*RUN_OPTIONS, *TRAIN_OPTIONS))
         + f" (default: {' '.join(RUNS)})",
     )
     ap.add_argument("--model", nargs="*", default=list(DEFAULT_MODEL), metavar="FIELD=VALUE",
@@ -609,8 +633,36 @@ def markdown(data: dict[str, Any]) -> str:
                                       for c in (*fams, "overall")) if m else "-")  # fmt: skip
             lines.append(f"| {s} | " + " | ".join(row) + " |")
         lines.append("")
+    lines += paired_gaps(runs, cols)
     lines += setup_lines(data)
     return "\n".join(lines)
+
+
+#: the variant pairs whose per-seed differences the targets of issue 13 are about
+PAIRS = (("AL+G12", "AL+G2"), ("full", "AL+G12"), ("full", "AL+G2"))
+
+
+def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
+    """Table lines: per variant pair and column, the mean over the common seeds of
+    ``minFDE(a) - minFDE(b)`` (m), relative to ``b``'s mean, and each seed's gap. Paired by seed
+    (same data, initialisation and batch order), which removes the spread both runs share."""
+    fde = {(x["run"], x["seed"]): x["metrics"] for x in runs}
+    lines = ["Paired by seed, minFDE@8s difference (m; relative to the second; each seed's gap):",
+             "", "| pair | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
+    rows = 0
+    for a, b in PAIRS:
+        seeds = sorted({s for r, s in fde if r == a} & {s for r, s in fde if r == b})
+        if not seeds:
+            continue
+        cells = []
+        for c in cols:
+            gap = np.array([fde[a, s][c]["min_fde"] - fde[b, s][c]["min_fde"] for s in seeds])
+            ref = np.mean([fde[b, s][c]["min_fde"] for s in seeds])
+            each = " ".join(f"{g:+.2f}" for g in gap)
+            cells.append(f"{gap.mean():+.3f} ({100 * gap.mean() / ref:+.1f} %) [{each}]")
+        lines.append(f"| {a} - {b} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
+        rows += 1
+    return [*lines, ""] if rows else []
 
 
 if __name__ == "__main__":

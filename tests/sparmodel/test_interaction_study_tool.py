@@ -72,3 +72,35 @@ def test_probe_overrides_change_the_preset_and_reject_unknown_fields() -> None:
     assert probe.scenario.tracks.object_id.shape[0] == 3
     with pytest.raises(SystemExit, match="ProbeConfig field"):
         tool.probe_config("queue", ["family=yield"])
+
+
+def test_paired_gaps_pair_runs_by_seed() -> None:
+    tool = _study_tool()
+
+    def run(name: str, seed: int, fde: float) -> dict:
+        return {"run": name, "seed": seed, "metrics": {"overall": {"min_fde": fde}}}
+
+    runs = [run("full", 0, 2.0), run("full", 1, 3.0), run("full", 2, 9.0),
+            run("AL+G2", 0, 2.5), run("AL+G2", 1, 3.5)]  # fmt: skip
+    lines = tool.paired_gaps(runs, ("overall",))
+    rows = [line for line in lines if line.startswith("| full - AL+G2")]
+    # seed 2 has no AL+G2 run: the pair uses seeds 0 and 1 only; -0.5 m against a 3.0 m mean
+    assert rows == ["| full - AL+G2 | 0,1 | -0.500 (-16.7 %) [-0.50 -0.50] |"]
+    assert [line for line in lines if "AL+G12" in line] == []  # no AL+G12 runs, no such pair
+    assert tool.paired_gaps([run("full", 0, 2.0)], ("overall",)) == []
+
+
+def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
+    tool = _study_tool()
+    cfg = GraphConfig.preset("paper")
+    graphs = [build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario, cfg)
+              for i in range(4)]  # fmt: skip
+    assert tool.training_graphs("full", graphs) is graphs
+    assert tool.training_graphs("full:bezier", graphs) is graphs
+    half = tool.training_graphs("full:bezier+a2a_half", graphs)
+    assert [h is g for h, g in zip(half, graphs, strict=True)] == [True, False, True, False]
+    for h, g in zip(half[1::2], graphs[1::2], strict=True):
+        assert g.relations["A2A"].num_edges > 0 and h.relations["A2A"].num_edges == 0
+        assert h.relations["A2L"] is g.relations["A2L"]
+    # the option changes the data, not the model
+    assert tool._model_fields("full:a2a_half", {}) == ("full", {})
