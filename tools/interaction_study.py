@@ -2,9 +2,10 @@
 
 Trains ``full``, ``AL+G12`` and ``AL+G2`` (by default with the Bezier decoder and mode scores,
 ``--model``; run names may add options, e.g. ``full:mlp`` or ``full:positions``, see
-``RUN_OPTIONS``, or change the training graphs: ``full:a2a_half``, ``TRAIN_OPTIONS``) for the same number of optimiser steps over ``--seeds`` on one mix of normal
-synthetic scenes (``womd_io.synthetic``, ``small`` preset) and interaction probes
-(``womd_io.synthetic.probes``: queue, yield, crosswalk, occluded leader), then scores the
+``RUN_OPTIONS``, or change the training graphs: ``full:a2a_half``, see ``TRAIN_OPTIONS``) for
+the same number of optimiser steps over ``--seeds`` on one mix of normal synthetic scenes
+(``womd_io.synthetic``, ``small`` preset) and interaction probes (``womd_io.synthetic.probes``:
+queue, yield, crosswalk, occluded leader), then scores the
 held-out scenes (other seed streams) per family and overall with the WOMD metrics
 (``sparmodel.evaluate``), next to constant velocity and each family's rule-based oracle.
 
@@ -343,17 +344,22 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 def _model_fields(run: str, overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """``variant[:option[+option]]`` -> (variant, ModelConfig fields): the study's ``--model``
     overrides, then the run's options (:data:`RUN_OPTIONS`)."""
-    variant, _, opts = run.partition(":")
+    variant = run.partition(":")[0]
     fields = dict(overrides)
-    for opt in filter(None, opts.split("+")):
+    for opt in _run_options(run):
         if opt not in TRAIN_OPTIONS:
             fields.update(RUN_OPTIONS[opt])
     return variant, fields
 
 
+def _run_options(run: str) -> list[str]:
+    """``"full:bezier+a2a_half"`` -> ``["bezier", "a2a_half"]``."""
+    return [opt for opt in run.partition(":")[2].split("+") if opt]
+
+
 def training_graphs(run: str, graphs: list[Any]) -> list[Any]:
     """The training graphs of ``run``: as built, or with :data:`TRAIN_OPTIONS` applied."""
-    if "a2a_half" not in run.partition(":")[2].split("+"):
+    if "a2a_half" not in _run_options(run):
         return graphs
     cut = _without(graphs[1::2], "A2A")
     return [cut[i // 2] if i % 2 else g for i, g in enumerate(graphs)]
@@ -649,7 +655,7 @@ def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
     fde = {(x["run"], x["seed"]): x["metrics"] for x in runs}
     lines = ["Paired by seed, minFDE@8s difference (m; relative to the second; each seed's gap):",
              "", "| pair | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
-    rows = 0
+    header = len(lines)
     for a, b in PAIRS:
         seeds = sorted({s for r, s in fde if r == a} & {s for r, s in fde if r == b})
         if not seeds:
@@ -661,8 +667,7 @@ def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
             each = " ".join(f"{g:+.2f}" for g in gap)
             cells.append(f"{gap.mean():+.3f} ({100 * gap.mean() / ref:+.1f} %) [{each}]")
         lines.append(f"| {a} - {b} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
-        rows += 1
-    return [*lines, ""] if rows else []
+    return [*lines, ""] if len(lines) > header else []
 
 
 if __name__ == "__main__":
