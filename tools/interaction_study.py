@@ -308,6 +308,7 @@ RUN_OPTIONS: dict[str, dict[str, Any]] = {
     "linear": {"message": "linear"},
     "scores": {"mode_scores": True},
     "noscores": {"mode_scores": False},
+    "a2a_closed": {"a2a_closed_init": True},
 }
 
 

@@ -192,3 +192,28 @@ def test_message_option_validation_default_and_parameters():
     assert {"msg.src.weight", "msg.dst.weight", "msg.edge.weight", "msg.out.weight"} <= mlp
     model = SparSceneModel(ModelConfig.preset("tiny", message="mlp"))
     assert all(layer.message == "mlp" for layer in [*model.til, *model.l2a, *model.a2a])
+
+
+def test_start_closed_mixes_in_sigmoid_bias_of_the_message_and_draws_nothing():
+    torch.manual_seed(0)
+    layer = GatedGraphAttention(8, 2, ffn_mult=2)
+    xs, xd = torch.randn(5, 8), torch.randn(4, 8)
+    src = torch.tensor([0, 3, 4, 1, 2, 0, 1, 4])
+    ptr = torch.tensor([0, 3, 5, 5, 8])  # target 2 has no incoming edge
+    ei = torch.stack([src, torch.tensor([0, 0, 0, 1, 1, 3, 3, 3])])
+    emb = torch.randn(8, 8)
+    rng = torch.get_rng_state()
+    layer.start_closed(-3.0)
+    assert torch.equal(torch.get_rng_state(), rng)
+    out = layer(xs, xd, ei, ptr, emb)
+    m = layer.out(layer.aggregate(xs, xd, ei, ptr, emb))
+    # the gate is sigmoid(-3) for every target and the feed-forward block adds nothing
+    want = xd + torch.sigmoid(torch.tensor(-3.0)) * (m - xd)
+    want[2] = xd[2]
+    torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-6)
+    assert 0.02 < float(((out - xd).abs().max() / (m - xd).abs().max()).detach()) < 0.05
+    # every part still learns: messages, gate and the zeroed feed-forward output
+    out.square().sum().backward()
+    for p in (layer.v.weight, layer.q.weight, layer.gate.weight, layer.gate.bias):
+        assert p.grad is not None and float(p.grad.abs().max()) > 0
+    assert layer.ffn is not None and float(layer.ffn[-1].weight.grad.abs().max()) > 0

@@ -133,9 +133,11 @@ def observed_reach(model: SparSceneModel, g: SceneGraph, kind: str, blocking: Bl
     return change.numpy(), scale
 
 
-def _model(variant: str, trained: bool, g: SceneGraph, message: str = "linear") -> SparSceneModel:
+def _model(
+    variant: str, trained: bool, g: SceneGraph, message: str = "linear", **fields: bool
+) -> SparSceneModel:
     torch.manual_seed(0)
-    cfg = ModelConfig.preset("tiny", variant=variant, future_steps=12, message=message)
+    cfg = ModelConfig.preset("tiny", variant=variant, future_steps=12, message=message, **fields)
     model = SparSceneModel(cfg)
     if trained:
         batch = GraphBatch.from_graph(collate([g, random_graph(4, num_agents=8, num_lanes=9)]))
@@ -186,6 +188,18 @@ def test_outputs_change_exactly_along_allowed_paths(scene, variant, trained, mes
         _check(ca, from_agent.T, f"{variant} {message} {name} agent->agent")
         cl, _ = observed_reach(model, scene, "lane", blocking)
         _check(cl, from_lane.T, f"{variant} {message} {name} lane->agent")
+
+
+@pytest.mark.parametrize("trained", [False, True], ids=["random", "trained"])
+def test_a2a_closed_init_still_carries_every_path(scene, trained):
+    # a closed A2A gate (sigmoid(-3)) attenuates A2A messages, it must not cut them
+    model = _model("full", trained, scene, a2a_closed_init=True)
+    from_agent, from_lane = allowed_reach(scene, model.config)
+    for name, blocking in KERNELS.items():
+        ca, _ = observed_reach(model, scene, "agent", blocking)
+        _check(ca, from_agent.T, f"closed {name} agent->agent")
+        cl, _ = observed_reach(model, scene, "lane", blocking)
+        _check(cl, from_lane.T, f"closed {name} lane->agent")
 
 
 @pytest.mark.parametrize("message", MESSAGE_FUNCTIONS)

@@ -104,3 +104,14 @@ def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
         assert h.relations["A2L"] is g.relations["A2L"]
     # the option changes the data, not the model
     assert tool._model_fields("full:a2a_half", {}) == ("full", {})
+
+
+def test_a2a_closed_option_sets_the_model_field_only() -> None:
+    tool = _study_tool()
+    assert tool._model_fields("full:a2a_closed", {"mode_scores": True}) == (
+        "full",
+        {"mode_scores": True, "a2a_closed_init": True},
+    )
+    cfg = tool._model_config("full:bezier+a2a_closed", "cpu-small", {})
+    assert cfg.a2a_closed_init and cfg.trajectory_param == "bezier" and cfg.variant == "full"
+    assert tool._model_config("full", "cpu-small", {}).a2a_closed_init is False

@@ -172,3 +172,36 @@ def test_decoder_plan_from_the_batch_spares_nonzero_and_changes_nothing(monkeypa
     assert moved.decoder_counts == b.decoder_counts and torch.equal(
         moved.decoder_order, b.decoder_order
     )
+
+
+def test_a2a_closed_init_changes_only_the_a2a_gates_and_feed_forward_outputs():
+    """``a2a_closed_init``: the same random draws as the default model, except the A2A gates
+    (weight 0, bias CLOSED_GATE_BIAS) and A2A feed-forward output layers (0), so each A2A
+    layer moves an agent's feature by sigmoid(-3) of its message; AL+G12 is unaffected."""
+    from sparmodel.config import CLOSED_GATE_BIAS
+
+    default, closed = _model(), _model(a2a_closed_init=True)
+    sd, sc = default.state_dict(), closed.state_dict()
+    changed = sorted(k for k in sd if not torch.equal(sd[k], sc[k]))
+    assert changed == sorted(
+        f"a2a.{i}.{p}"
+        for i in range(2)
+        for p in ("gate.weight", "gate.bias", "ffn.3.weight", "ffn.3.bias")
+    )
+    assert torch.equal(
+        sc["a2a.1.gate.bias"], torch.full_like(sc["a2a.1.gate.bias"], CLOSED_GATE_BIAS)
+    )
+    b = GraphBatch.from_graph(random_graph(6, num_agents=10))
+    h = ModelConfig.preset("tiny").hidden
+    with torch.no_grad():
+        f_default, f_closed = default.encode(b), closed.encode(b)
+    torch.testing.assert_close(f_closed[:, : 2 * h], f_default[:, : 2 * h], rtol=0, atol=0)
+    moved = (f_closed[:, 2 * h :] - f_closed[:, h : 2 * h]).abs().max()
+    moved_default = (f_default[:, 2 * h :] - f_default[:, h : 2 * h]).abs().max()
+    assert 0 < float(moved) < 0.2 * float(moved_default)
+    g12 = _model(variant="AL+G12", a2a_closed_init=True).state_dict()
+    assert all(torch.equal(v, _model(variant="AL+G12").state_dict()[k]) for k, v in g12.items())
+    # older configs (no field) load as the default
+    old = {k: v for k, v in closed.config.to_dict().items() if k != "a2a_closed_init"}
+    assert ModelConfig.from_dict(old).a2a_closed_init is False
+    assert ModelConfig.from_json(closed.config.to_json()) == closed.config

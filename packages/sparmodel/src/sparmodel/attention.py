@@ -125,7 +125,7 @@ class GatedGraphAttention(nn.Module):
         self.out = nn.Linear(hidden, hidden)
         self.gate = nn.Linear(2 * hidden, hidden)
         self.dropout = nn.Dropout(dropout) if dropout else nn.Identity()
-        self.ffn: nn.Module | None = None
+        self.ffn: nn.Sequential | None = None
         if ffn_mult > 0:
             self.ffn = nn.Sequential(
                 nn.LayerNorm(hidden),
@@ -133,6 +133,20 @@ class GatedGraphAttention(nn.Module):
                 nn.ReLU(),
                 nn.Linear(ffn_mult * hidden, hidden),
             )
+
+    @torch.no_grad()
+    def start_closed(self, gate_bias: float) -> None:
+        """Start as (nearly) the identity: gate weights 0 and bias ``gate_bias``, so every
+        target's gate is ``sigmoid(gate_bias)``, and the feed-forward block's output layer 0.
+        The messages themselves keep their random initialisation (they learn while the gate
+        is nearly shut, and the gate opens where they help). Draws no random numbers."""
+        self.gate.weight.zero_()
+        self.gate.bias.fill_(gate_bias)
+        if self.ffn is not None:
+            last = self.ffn[-1]
+            assert isinstance(last, nn.Linear)
+            last.weight.zero_()
+            last.bias.zero_()
 
     def aggregate(
         self,

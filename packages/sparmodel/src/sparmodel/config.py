@@ -37,6 +37,10 @@ TRAJECTORY_PARAMS = ("positions", "bezier")
 #: ``phi(x_i, x_j, e_ij)``; the paper, Sec. III.E, names a "learnable message function" without
 #: fixing its form)
 MESSAGE_FUNCTIONS = ("linear", "mlp")
+#: gate bias of an A2A layer that starts closed (``ModelConfig.a2a_closed_init``):
+#: ``sigmoid(-3) = 0.047``, so at the first step an agent's feature takes under 5 % of its A2A
+#: message, and Adam (whose steps do not shrink with the gradient) can still open the gate
+CLOSED_GATE_BIAS = -3.0
 
 # Default DataLoader workers of `sparmodel train`, from the measured loader rate
 # (docs/benchmarks.md, "Training data loading"): one worker (SceneDataset + collate_scenes,
@@ -57,7 +61,10 @@ class ModelConfig:
     it), ``decoder_hidden`` the width of the decoder MLPs. Input scales divide raw metric inputs
     (metres, m/s) before the first linear layer; ``output_scale`` multiplies the decoder output.
     ``trajectory_param`` picks the decoder output (:data:`TRAJECTORY_PARAMS`), ``message`` the
-    attention layers' message function (:data:`MESSAGE_FUNCTIONS`).
+    attention layers' message function (:data:`MESSAGE_FUNCTIONS`). ``a2a_closed_init`` starts
+    the A2A layers closed (:meth:`sparmodel.attention.GatedGraphAttention.start_closed` with
+    :data:`CLOSED_GATE_BIAS`): ``full`` then begins as ``AL+G12`` and opens A2A as far as the
+    loss asks (not in the paper, which gives no initialisation; docs/results.md, fifth round).
     """
 
     hidden: int = 128
@@ -82,6 +89,7 @@ class ModelConfig:
     trajectory_param: str = "positions"
     bezier_degree: int = 7
     message: str = "linear"
+    a2a_closed_init: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

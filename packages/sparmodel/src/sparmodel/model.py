@@ -19,7 +19,7 @@ from torch import nn
 from sparmodel.attention import GatedGraphAttention
 from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, RELATION_IDS, GraphBatch, TensorSet
 from sparmodel.blocking import Blocking, TargetBlocks, map_row_blocks, target_blocks
-from sparmodel.config import ModelConfig
+from sparmodel.config import CLOSED_GATE_BIAS, ModelConfig
 from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
 
 
@@ -126,6 +126,10 @@ class SparSceneModel(nn.Module):
         self.til = stack(config.til_layers if config.use_til else 0)
         self.l2a = stack(config.l2a_layers if config.use_l2a else 0)
         self.a2a = stack(config.a2a_layers if config.use_a2a else 0)
+        if config.a2a_closed_init:
+            for layer in self.a2a:
+                assert isinstance(layer, GatedGraphAttention)
+                layer.start_closed(CLOSED_GATE_BIAS)
         self.decoders = nn.ModuleDict({name: TrajectoryDecoder(config) for name in DECODER_NAMES})
         self.register_buffer(
             "decoder_of_type", torch.tensor(DECODER_OF_TYPE, dtype=torch.int64), persistent=False
