@@ -145,6 +145,29 @@ def _without(graphs: list[Any], relation: str) -> list[Any]:
     return out
 
 
+def _nearest_a2a(graphs: list[Any], k: int) -> list[Any]:
+    """The graphs with each agent's A2A senders cut to its ``k`` nearest (by the distance in
+    the edge's ``dx, dy``; ties by CSR position), CSR order kept; other relations untouched."""
+    from scenegraph import Relation
+
+    out = []
+    for g in graphs:
+        r = g.relations["A2A"]
+        deg = np.diff(r.indptr)
+        target = np.repeat(np.arange(deg.size), deg)
+        dist = np.hypot(r.arrays["attr"][:, 0], r.arrays["attr"][:, 1])
+        order = np.lexsort((dist, target))  # by target, then distance (stable)
+        rank = np.arange(order.size) - r.indptr[target[order]]
+        keep = np.sort(order[rank < k])
+        indptr = np.concatenate([[0], np.cumsum(np.minimum(deg, k))]).astype(r.indptr.dtype)
+        near = Relation(
+            r.src, r.dst, indptr, r.indices[keep], spec=r.spec,
+            **{name: a[keep] for name, a in r.arrays.items()},
+        )  # fmt: skip
+        out.append(dataclasses.replace(g, relations={**g.relations, "A2A": near}))
+    return out
+
+
 # --------------------------------------------------------------------------- scoring
 
 
@@ -314,8 +337,29 @@ RUN_OPTIONS: dict[str, dict[str, Any]] = {
 
 #: run-name options that change the training graphs, not the model: ``full:a2a_half`` trains on
 #: graphs whose A2A edges are removed from every other training scene (a fixed half of each
-#: family), so that the same-lane agents of those scenes reach the ego through TiL only
-TRAIN_OPTIONS = ("a2a_half",)
+#: family), so that the same-lane agents of those scenes reach the ego through TiL only;
+#: ``full:a2a_none`` removes them from every training scene (a control: the A2A layers are built,
+#: drawing the same random numbers as ``full``, but never receive a message or a gradient; score
+#: it by its ``ablate["no_A2A"]`` entry, where the held-out scenes have no A2A edges either)
+TRAIN_OPTIONS = ("a2a_half", "a2a_none")
+#: run-name option that changes the training *and* held-out graphs: ``full:a2a_near8`` keeps
+#: only each agent's 8 nearest A2A senders (any ``a2a_near<k>``); the paper preset's A2A is
+#: nearly complete on the ``small`` scenes (44 senders per visible agent of 46)
+GRAPH_OPTION_PREFIX = "a2a_near"
+
+
+def _a2a_cap(run: str) -> int | None:
+    """``k`` of an ``a2a_near<k>`` option of ``run``, or ``None``."""
+    caps = [o[len(GRAPH_OPTION_PREFIX) :] for o in _run_options(run)]
+    caps = [c for c, o in zip(caps, _run_options(run), strict=True)
+            if o.startswith(GRAPH_OPTION_PREFIX)]  # fmt: skip
+    return int(caps[0]) if caps else None
+
+
+def run_graphs(run: str, graphs: list[Any]) -> list[Any]:
+    """Graphs as ``run`` sees them (train and held-out): with its ``a2a_near<k>`` cap."""
+    k = _a2a_cap(run)
+    return graphs if k is None else _nearest_a2a(graphs, k)
 
 
 def parse_overrides(items: list[str]) -> dict[str, Any]:
@@ -348,7 +392,7 @@ def _model_fields(run: str, overrides: dict[str, Any]) -> tuple[str, dict[str, A
     variant = run.partition(":")[0]
     fields = dict(overrides)
     for opt in _run_options(run):
-        if opt not in TRAIN_OPTIONS:
+        if opt not in TRAIN_OPTIONS and not opt.startswith(GRAPH_OPTION_PREFIX):
             fields.update(RUN_OPTIONS[opt])
     return variant, fields
 
@@ -360,7 +404,10 @@ def _run_options(run: str) -> list[str]:
 
 def training_graphs(run: str, graphs: list[Any]) -> list[Any]:
     """The training graphs of ``run``: as built, or with :data:`TRAIN_OPTIONS` applied."""
-    if "a2a_half" not in _run_options(run):
+    options = _run_options(run)
+    if "a2a_none" in options:
+        return _without(graphs, "A2A")
+    if "a2a_half" not in options:
         return graphs
     cut = _without(graphs[1::2], "A2A")
     return [cut[i // 2] if i % 2 else g for i, g in enumerate(graphs)]
@@ -390,7 +437,7 @@ def _train(
             "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
             max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
         )  # fmt: skip
-        graphs = training_graphs(run, _DATA["train"]["graphs"])
+        graphs = training_graphs(run, run_graphs(run, _DATA["train"]["graphs"]))
         model = train(cfg, SceneDataset(graphs), on_step=hist.on_step).model
     return model.eval(), hist
 
@@ -404,7 +451,7 @@ def train_and_score(
     from sparmodel import predict_all
 
     torch.set_num_threads(1)
-    he = _DATA["heldout"]
+    he = {**_DATA["heldout"], "graphs": run_graphs(run, _DATA["heldout"]["graphs"])}
     t0 = time.perf_counter()
     model, hist = _train(run, seed, steps, batch, lr, preset, overrides)
     train_s = time.perf_counter() - t0

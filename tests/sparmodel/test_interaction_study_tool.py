@@ -104,6 +104,10 @@ def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
         assert h.relations["A2L"] is g.relations["A2L"]
     # the option changes the data, not the model
     assert tool._model_fields("full:a2a_half", {}) == ("full", {})
+    none = tool.training_graphs("full:a2a_none", graphs)
+    assert [h.relations["A2A"].num_edges for h in none] == [0, 0, 0, 0]
+    assert all(h.relations["L2A"] is g.relations["L2A"] for h, g in zip(none, graphs, strict=True))
+    assert tool._model_fields("full:a2a_none", {}) == ("full", {})
 
 
 def test_a2a_closed_option_sets_the_model_field_only() -> None:
@@ -115,3 +119,28 @@ def test_a2a_closed_option_sets_the_model_field_only() -> None:
     cfg = tool._model_config("full:bezier+a2a_closed", "cpu-small", {})
     assert cfg.a2a_closed_init and cfg.trajectory_param == "bezier" and cfg.variant == "full"
     assert tool._model_config("full", "cpu-small", {}).a2a_closed_init is False
+
+
+def test_a2a_near_keeps_each_agents_k_nearest_senders_in_csr_order() -> None:
+    from womd_io import SynthConfig, generate_scenario
+
+    tool = _study_tool()
+    g = build_scene_graph(generate_scenario(3, SynthConfig.preset("small"), index=0),
+                          GraphConfig.preset("paper"))  # fmt: skip
+    assert tool.run_graphs("full", [g])[0] is g
+    (near,) = tool.run_graphs("full:bezier+a2a_near8", [g])
+    r, n = g.relations["A2A"], near.relations["A2A"]
+    assert max(np.diff(r.indptr)) > 8  # the cap bites
+    for i in range(r.num_dst):
+        src = r.indices[r.indptr[i] : r.indptr[i + 1]]
+        d = np.hypot(*r.arrays["attr"][r.indptr[i] : r.indptr[i + 1], :2].T)
+        want = src[np.sort(np.argsort(d, kind="stable")[:8])]
+        got = n.indices[n.indptr[i] : n.indptr[i + 1]]
+        assert got.tolist() == want.tolist(), i
+    e = n.indptr[-1]
+    assert n.arrays["attr"].shape == (e, 4) and n.arrays["kind"].shape == (e,)
+    assert near.relations["L2A"] is g.relations["L2A"]
+    assert tool._model_fields("full:a2a_near8", {}) == ("full", {})
+    model = SparSceneModel(ModelConfig.preset("tiny")).eval()
+    with torch.no_grad():
+        assert torch.isfinite(model(GraphBatch.from_graph(near)).trajectories).all()
