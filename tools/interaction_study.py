@@ -697,14 +697,16 @@ PAIRS = (("AL+G12", "AL+G2"), ("full", "AL+G12"), ("full", "AL+G2"))
 
 
 def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
-    """Table lines: per variant pair and column, the mean over the common seeds of
-    ``minFDE(a) - minFDE(b)`` (m), relative to ``b``'s mean, and each seed's gap. Paired by seed
-    (same data, initialisation and batch order), which removes the spread both runs share."""
+    """Table lines: per variant pair (:data:`PAIRS`, then every optioned run such as
+    ``full:a2a_near8`` against each plain variant) and column, the mean over the common seeds
+    of ``minFDE(a) - minFDE(b)`` (m), relative to ``b``'s mean, and each seed's gap. Paired by
+    seed (same data, initialisation and batch order), which removes the spread both runs share."""
     fde = {(x["run"], x["seed"]): x["metrics"] for x in runs}
+    optioned = sorted({r for r, _ in fde if ":" in r})
     lines = ["Paired by seed, minFDE@8s difference (m; relative to the second; each seed's gap):",
              "", "| pair | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
     header = len(lines)
-    for a, b in PAIRS:
+    for a, b in (*PAIRS, *((o, v) for o in optioned for v in ("full", "AL+G12", "AL+G2"))):
         seeds = sorted({s for r, s in fde if r == a} & {s for r, s in fde if r == b})
         if not seeds:
             continue

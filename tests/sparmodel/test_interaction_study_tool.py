@@ -88,6 +88,11 @@ def test_paired_gaps_pair_runs_by_seed() -> None:
     assert rows == ["| full - AL+G2 | 0,1 | -0.500 (-16.7 %) [-0.50 -0.50] |"]
     assert [line for line in lines if "AL+G12" in line] == []  # no AL+G12 runs, no such pair
     assert tool.paired_gaps([run("full", 0, 2.0)], ("overall",)) == []
+    # an optioned run is paired with each plain variant that shares its seeds
+    lines = tool.paired_gaps([*runs, run("full:a2a_near8", 1, 2.0)], ("overall",))
+    rows = [line for line in lines if line.startswith("| full:a2a_near8 - ")]
+    assert rows == ["| full:a2a_near8 - full | 1 | -1.000 (-33.3 %) [-1.00] |",
+                    "| full:a2a_near8 - AL+G2 | 1 | -1.500 (-42.9 %) [-1.50] |"]  # fmt: skip
 
 
 def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
