@@ -2,7 +2,8 @@
 
 Trains ``full``, ``AL+G12`` and ``AL+G2`` (by default with the Bezier decoder and mode scores,
 ``--model``; run names may add options, e.g. ``full:mlp`` or ``full:positions``, see
-``RUN_OPTIONS``, or change the training graphs: ``full:a2a_half``, see ``TRAIN_OPTIONS``) for
+``RUN_OPTIONS``, or change the training graphs: ``full:a2a_half``, see ``TRAIN_OPTIONS``, or
+all graphs: ``full:a2a_near8``, see ``GRAPH_OPTION_PREFIX``) for
 the same number of optimiser steps over ``--seeds`` on one mix of normal synthetic scenes
 (``womd_io.synthetic``, ``small`` preset) and interaction probes (``womd_io.synthetic.probes``:
 queue, yield, crosswalk, occluded leader), then scores the
@@ -40,6 +41,15 @@ yield probes alone)::
 
     uv run python tools/interaction_study.py --out docs/results_interaction/study4_normal400.json \\
         --only-markdown
+
+The fifth round (A2A closed at the start, a control that never uses A2A, A2A cut to the 8
+nearest senders), added to a copy of the fourth round's JSON::
+
+    cp docs/results_interaction/study4_normal400.json docs/results_interaction/study5.json
+    uv run python tools/interaction_study.py --steps 4000 --train-normal 400 --train-probes 400 \\
+        --heldout-normal 80 --heldout-probes 100 --seeds 0 1 2 --jobs 3 \\
+        --runs full:a2a_closed full:a2a_none full:a2a_near8 \\
+        --out docs/results_interaction/study5.json --markdown
 
 ``--probe FIELD=VALUE`` changes every family's preset (diagnostics; e.g. ``distractors=0,0``
 leaves the ego, the key agent and the SDC, so the ego hears two agents instead of 3-6).
@@ -504,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=list(RUNS),
         help="VARIANT[:OPTION[+OPTION]] with options "
-        + ", ".join((*RUN_OPTIONS, *TRAIN_OPTIONS))
+        + ", ".join((*RUN_OPTIONS, *TRAIN_OPTIONS, f"{GRAPH_OPTION_PREFIX}<k>"))
         + f" (default: {' '.join(RUNS)})",
     )
     ap.add_argument("--model", nargs="*", default=list(DEFAULT_MODEL), metavar="FIELD=VALUE",
