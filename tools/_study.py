@@ -3,8 +3,12 @@ their results JSON, written atomically and resumable, and the cells of their Mar
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +22,33 @@ def _json_default(v: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(v)}")
 
 
-def save_json(path: Path, data: dict[str, Any]) -> None:
-    """``data`` as sorted, indented JSON (numpy scalars as numbers), replacing ``path`` whole."""
-    text = json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
-    atomic_write_text(path, text, fsync=False)
+@contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``folder`` itself (no lock file to leave behind)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
+
+
+def save_json(path: Path, data: dict[str, Any], merge: tuple[str, ...] = ()) -> None:
+    """``data`` as sorted, indented JSON (numpy scalars as numbers), replacing ``path`` whole.
+
+    ``merge`` names keyed collections (e.g. ``("runs",)``) that several studies may fill in one
+    file at once: under a lock on the folder, the entries another writer saved since ``data``
+    was read are added to ``data`` (in place; ``data``'s own entries win) before the write, so
+    no finished run is lost. Only when both have the same ``setup``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(path.parent):
+        if merge and path.exists():
+            disk = json.loads(path.read_text())
+            if disk.get("setup") == data.get("setup"):
+                for key in merge:
+                    data[key] = {**disk.get(key, {}), **data.get(key, {})}
+        text = json.dumps(data, indent=1, sort_keys=True, default=_json_default) + "\n"
+        atomic_write_text(path, text, fsync=False)
 
 
 def mean_std(values: list[float | None]) -> str:

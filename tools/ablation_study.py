@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     data["setup"] = setup
     if data.get("cv") is None:
         data["cv"] = _metrics_dict(evaluate_constant_velocity(scenarios, with_map=False))
-        save_json(args.out, data)
+        save_json(args.out, data, merge=("runs", "edges"))
 
     graphs: dict[tuple[float, str], tuple[list[Any], list[Any]]] = {}
 
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                 data["edges"][ekey] = {
                     c: float(v) for c, v in zip(EDGE_COUNT_COLUMNS, counts, strict=True)
                 }
-                save_json(args.out, data)
+                save_json(args.out, data, merge=("runs", "edges"))
             print(f"graphs {gcfg.describe()}: {time.perf_counter() - t0:.0f} s", flush=True)
             graphs[key] = (g_tr, g_he)
         return graphs[key]
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             "final_loss": float(np.mean(hist.loss[-20:])), "metrics": _metrics_dict(mm),
         }  # fmt: skip
         data["runs"][key] = rec
-        save_json(args.out, data)
+        save_json(args.out, data, merge=("runs", "edges"))
         print(
             f"[{k + 1}/{len(todo)}] {key}: minFDE@8s {rec['metrics']['8s']['min_fde']:.3f} m "
             f"(CV {data['cv']['8s']['min_fde']:.3f}) in {train_s:.0f} s", flush=True,

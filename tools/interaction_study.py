@@ -74,6 +74,8 @@ from _study import mean_std, save_json, setup_lines
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
 RUNS = ("full", "AL+G12", "AL+G2")
+#: the results JSON's collections that concurrent studies into one ``--out`` add to
+MERGED = ("runs", "wall_s")
 #: ModelConfig overrides of every run unless ``--model`` says otherwise (docs/results.md)
 DEFAULT_MODEL = ("trajectory_param=bezier", "mode_scores=true")
 DT = 0.1
@@ -559,7 +561,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data + graphs: {time.perf_counter() - t0:.0f} s", flush=True)
     if data.get("reference") is None:
         data["reference"] = oracle_and_cv(_DATA["heldout"], args.probe)
-        save_json(args.out, data)
+        save_json(args.out, data, merge=MERGED)
     # the three variants first (seed by seed), the decoder option last
     variants = [r for r in args.runs if ":" not in r]
     options = [r for r in args.runs if ":" in r]
@@ -576,7 +578,7 @@ def main(argv: list[str] | None = None) -> int:
             r, s = futs[fut]
             rec = fut.result()
             data["runs"][run_key(r, s)] = rec
-            save_json(args.out, data)
+            save_json(args.out, data, merge=MERGED)
             m = rec["metrics"]
             groups = " ".join(f"{g} {v['min_fde']:.3f}" for g, v in m.items())
             print(f"[{k + 1}/{len(todo)}] {run_key(r, s)}: minFDE@8s {groups} "
@@ -585,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
     data.setdefault("wall_s", {})[time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())] = (
         time.perf_counter() - t0
     )
-    save_json(args.out, data)
+    save_json(args.out, data, merge=MERGED)
     if args.markdown:
         print(markdown(data))
     return 0

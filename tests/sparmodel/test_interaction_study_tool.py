@@ -7,6 +7,7 @@ keyword arrays)."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -149,3 +150,28 @@ def test_a2a_near_keeps_each_agents_k_nearest_senders_in_csr_order() -> None:
     model = SparSceneModel(ModelConfig.preset("tiny")).eval()
     with torch.no_grad():
         assert torch.isfinite(model(GraphBatch.from_graph(near)).trajectories).all()
+
+
+def test_two_studies_saving_into_one_json_keep_each_others_runs(tmp_path: Path) -> None:
+    _study_tool()  # puts tools/ on sys.path
+    from _study import save_json
+
+    out = tmp_path / "study.json"
+    setup = {"steps": 10}
+    save_json(out, {"runs": {}, "setup": setup, "wall_s": {}}, merge=("runs", "wall_s"))
+    # both studies read the file before either finished a run
+    a, b = (json.loads(out.read_text()) for _ in range(2))
+    a["runs"]["full|seed=0"] = {"x": 1}
+    save_json(out, a, merge=("runs", "wall_s"))
+    b["runs"]["AL+G2|seed=0"] = {"x": 2}
+    b["wall_s"]["t"] = 5.0
+    save_json(out, b, merge=("runs", "wall_s"))
+    disk = json.loads(out.read_text())
+    assert disk["runs"] == {"full|seed=0": {"x": 1}, "AL+G2|seed=0": {"x": 2}}
+    assert b["runs"] == disk["runs"] and disk["wall_s"] == {"t": 5.0}
+    # another setup is not merged, and without merge the file is replaced whole
+    save_json(out, {"runs": {"y": 3}, "setup": {"steps": 20}}, merge=("runs",))
+    assert json.loads(out.read_text())["runs"] == {"y": 3}
+    save_json(out, {"runs": {}, "setup": {"steps": 20}})
+    assert json.loads(out.read_text())["runs"] == {}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.json"]  # no lock or temp file
