@@ -142,26 +142,29 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def _without(graphs: list[Any], relation: str) -> list[Any]:
-    """The graphs with no edge of ``relation`` (its stage then passes its input on)."""
+def _keep_edges(g: Any, relation: str, keep: np.ndarray, indptr: np.ndarray) -> Any:
+    """``g`` with ``relation`` cut to the edges ``keep`` (ascending, so the CSR order stays),
+    whose new row pointer is ``indptr``; every other relation is shared, not copied."""
     from scenegraph import Relation
 
-    out = []
-    for g in graphs:
-        r = g.relations[relation]
-        empty = Relation(
-            r.src, r.dst, np.zeros_like(r.indptr), r.indices[:0], spec=r.spec,
-            **{name: a[:0] for name, a in r.arrays.items()},
-        )  # fmt: skip
-        out.append(dataclasses.replace(g, relations={**g.relations, relation: empty}))
-    return out
+    r = g.relations[relation]
+    cut = Relation(
+        r.src, r.dst, indptr.astype(r.indptr.dtype), r.indices[keep], spec=r.spec,
+        **{name: a[keep] for name, a in r.arrays.items()},
+    )  # fmt: skip
+    return dataclasses.replace(g, relations={**g.relations, relation: cut})
+
+
+def _without(graphs: list[Any], relation: str) -> list[Any]:
+    """The graphs with no edge of ``relation`` (its stage then passes its input on)."""
+    none = np.zeros(0, dtype=np.int64)
+    return [_keep_edges(g, relation, none, np.zeros_like(g.relations[relation].indptr))
+            for g in graphs]  # fmt: skip
 
 
 def _nearest_a2a(graphs: list[Any], k: int) -> list[Any]:
     """The graphs with each agent's A2A senders cut to its ``k`` nearest (by the distance in
     the edge's ``dx, dy``; ties by CSR position), CSR order kept; other relations untouched."""
-    from scenegraph import Relation
-
     out = []
     for g in graphs:
         r = g.relations["A2A"]
@@ -170,13 +173,8 @@ def _nearest_a2a(graphs: list[Any], k: int) -> list[Any]:
         dist = np.hypot(r.arrays["attr"][:, 0], r.arrays["attr"][:, 1])
         order = np.lexsort((dist, target))  # by target, then distance (stable)
         rank = np.arange(order.size) - r.indptr[target[order]]
-        keep = np.sort(order[rank < k])
-        indptr = np.concatenate([[0], np.cumsum(np.minimum(deg, k))]).astype(r.indptr.dtype)
-        near = Relation(
-            r.src, r.dst, indptr, r.indices[keep], spec=r.spec,
-            **{name: a[keep] for name, a in r.arrays.items()},
-        )  # fmt: skip
-        out.append(dataclasses.replace(g, relations={**g.relations, "A2A": near}))
+        indptr = np.concatenate([[0], np.cumsum(np.minimum(deg, k))])
+        out.append(_keep_edges(g, "A2A", np.sort(order[rank < k]), indptr))
     return out
 
 
@@ -362,10 +360,10 @@ GRAPH_OPTION_PREFIX = "a2a_near"
 
 def _a2a_cap(run: str) -> int | None:
     """``k`` of an ``a2a_near<k>`` option of ``run``, or ``None``."""
-    caps = [o[len(GRAPH_OPTION_PREFIX) :] for o in _run_options(run)]
-    caps = [c for c, o in zip(caps, _run_options(run), strict=True)
-            if o.startswith(GRAPH_OPTION_PREFIX)]  # fmt: skip
-    return int(caps[0]) if caps else None
+    for opt in _run_options(run):
+        if opt.startswith(GRAPH_OPTION_PREFIX):
+            return int(opt[len(GRAPH_OPTION_PREFIX) :])
+    return None
 
 
 def run_graphs(run: str, graphs: list[Any]) -> list[Any]:
@@ -712,13 +710,14 @@ def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
     """Table lines: per variant pair (:data:`PAIRS`, then every optioned run such as
     ``full:a2a_near8`` against each plain variant) and column, the mean over the common seeds
     of ``minFDE(a) - minFDE(b)`` (m), relative to ``b``'s mean, and each seed's gap. Paired by
-    seed (same data, initialisation and batch order), which removes the spread both runs share."""
+    seed (same data and batch order; the same initial weights only for the modules both build
+    before their first difference, see docs/results.md, fifth round)."""
     fde = {(x["run"], x["seed"]): x["metrics"] for x in runs}
     optioned = sorted({r for r, _ in fde if ":" in r})
     lines = ["Paired by seed, minFDE@8s difference (m; relative to the second; each seed's gap):",
              "", "| pair | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
     header = len(lines)
-    for a, b in (*PAIRS, *((o, v) for o in optioned for v in ("full", "AL+G12", "AL+G2"))):
+    for a, b in (*PAIRS, *((o, v) for o in optioned for v in RUNS)):
         seeds = sorted({s for r, s in fde if r == a} & {s for r, s in fde if r == b})
         if not seeds:
             continue
