@@ -26,7 +26,8 @@ Per trained model it also measures:
 
 Runs execute ``--jobs`` at a time in forked worker processes (one torch thread each) that share
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
-atomic), and a rerun skips the runs already there.
+atomic; studies running at once into one ``--out`` keep each other's runs), and a rerun skips
+the runs already there.
 
 Examples (what docs/results.md reports; the fourth round: 400 normal training scenes, and
 yield probes alone)::
