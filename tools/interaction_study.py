@@ -367,6 +367,19 @@ def _a2a_cap(run: str) -> int | None:
     return None
 
 
+def check_run(run: str) -> None:
+    """Refuse (one line, exit 1) a run name with an unknown variant or option, before any work."""
+    variant = run.partition(":")[0]
+    if variant not in RUNS:
+        raise SystemExit(f"--runs {run!r}: unknown variant {variant!r} (choose from {RUNS})")
+    for opt in _run_options(run):
+        cap = opt[len(GRAPH_OPTION_PREFIX) :] if opt.startswith(GRAPH_OPTION_PREFIX) else None
+        if cap is not None and not (cap.isdigit() and int(cap) > 0):
+            raise SystemExit(f"--runs {run!r}: {opt!r} needs a positive k ({GRAPH_OPTION_PREFIX}8)")
+        if cap is None and opt not in RUN_OPTIONS and opt not in TRAIN_OPTIONS:
+            raise SystemExit(f"--runs {run!r}: unknown option {opt!r}")
+
+
 def run_graphs(run: str, graphs: list[Any]) -> list[Any]:
     """Graphs as ``run`` sees them (train and held-out): with its ``a2a_near<k>`` cap."""
     k = _a2a_cap(run)
@@ -543,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
         setup["families"] = args.families
     if args.probe:
         setup["probe"] = args.probe
+    for run in args.runs:
+        check_run(run)
     overrides = parse_overrides(args.model)
     for run in args.runs:
         _model_config(run, args.preset, overrides)  # a bad run name fails before any work

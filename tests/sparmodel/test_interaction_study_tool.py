@@ -175,3 +175,19 @@ def test_two_studies_saving_into_one_json_keep_each_others_runs(tmp_path: Path) 
     save_json(out, {"runs": {}, "setup": {"steps": 20}})
     assert json.loads(out.read_text())["runs"] == {}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study.json"]  # no lock or temp file
+
+
+@pytest.mark.parametrize(
+    ("run", "message"),
+    [
+        ("full:bogus", "unknown option 'bogus'"),
+        ("G3", "unknown variant 'G3'"),
+        ("full:a2a_nearX", "'a2a_nearX' needs a positive k"),
+        ("full:a2a_near0", "'a2a_near0' needs a positive k"),
+    ],
+)
+def test_bad_run_names_are_refused_in_one_line_before_any_work(run: str, message: str) -> None:
+    tool = _study_tool()
+    with pytest.raises(SystemExit, match=message):
+        tool.main(["--runs", run, "--out", "/nonexistent/never-written.json"])
+    tool.check_run("full:bezier+a2a_near8")  # a good name passes
