@@ -205,3 +205,34 @@ def test_a2a_closed_init_changes_only_the_a2a_gates_and_feed_forward_outputs():
     old = {k: v for k, v in closed.config.to_dict().items() if k != "a2a_closed_init"}
     assert ModelConfig.from_dict(old).a2a_closed_init is False
     assert ModelConfig.from_json(closed.config.to_json()) == closed.config
+
+
+def test_variants_built_after_one_seed_share_the_weights_of_their_common_modules():
+    """Each module draws its initial weights from a stream seeded by (one global draw, its
+    name): full, AL+G12 and AL+G2 built after one seed start with the same encoders, TiL, L2A
+    and decoders (so a seed-paired comparison compares the stages, not the random draw), and
+    leave the global RNG at the same place; another seed draws other weights."""
+    built = {}
+    after = {}
+    for variant in VARIANTS:
+        built[variant] = _model(variant=variant).state_dict()
+        after[variant] = torch.rand(3)
+    full = built["full"]
+    for variant, sd in built.items():
+        assert set(sd) <= set(full)
+        assert all(torch.equal(v, full[k]) for k, v in sd.items()), variant
+        torch.testing.assert_close(after[variant], after["full"], rtol=0, atol=0)
+    assert any(k.startswith("a2a.") for k in full) and any(k.startswith("til.") for k in full)
+    torch.manual_seed(1)
+    other = SparSceneModel(ModelConfig.preset("tiny")).state_dict()
+    for k in (
+        "decoders.vehicle.head.3.weight",
+        "til.0.gate.weight",
+        "agent_encoder.gru.weight_hh_l0",
+    ):
+        assert not torch.equal(other[k], full[k]), k
+    # modules of one kind draw different weights (their streams are named apart)
+    assert not torch.equal(full["a2a.0.gate.weight"], full["a2a.1.gate.weight"])
+    assert not torch.equal(
+        full["decoders.vehicle.mode_embedding"], full["decoders.cyclist.mode_embedding"]
+    )

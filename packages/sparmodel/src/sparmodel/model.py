@@ -11,7 +11,11 @@ predict them; they still get a trajectory so every agent row is filled).
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 from torch import nn
@@ -21,6 +25,23 @@ from sparmodel.batch import DECODER_NAMES, DECODER_OF_TYPE, RELATION_IDS, GraphB
 from sparmodel.blocking import Blocking, TargetBlocks, map_row_blocks, target_blocks
 from sparmodel.config import CLOSED_GATE_BIAS, ModelConfig
 from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
+
+_M = TypeVar("_M", bound=nn.Module)
+
+
+@contextmanager
+def _init_stream(base: int, name: str) -> Iterator[None]:
+    """Draw the parameters built inside from a random stream of their own, seeded by
+    ``(base, name)``, and leave the global torch RNG where it was."""
+    digest = hashlib.blake2b(f"{base}/{name}".encode(), digest_size=8).digest()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int.from_bytes(digest, "little") >> 1)
+        yield
+
+
+def _build(base: int, name: str, make: Callable[[], _M]) -> _M:
+    with _init_stream(base, name):
+        return make()
 
 
 @dataclass
@@ -102,6 +123,10 @@ class SparSceneModel(nn.Module):
     ``None``: :meth:`Blocking.for_device` of the batch, i.e. blocked for inference on a CPU and
     unblocked for training or CUDA). It changes the schedule, not the result, and is not part
     of the checkpoint.
+
+    Initial weights: one draw from the global torch RNG seeds a stream per module, named as in
+    the state dict (``til.0``, ``decoders.vehicle``, ...). Variants built after the same seed
+    start their common modules alike, so seed-paired runs differ by the stages alone.
     """
 
     decoder_of_type: torch.Tensor
@@ -111,26 +136,33 @@ class SparSceneModel(nn.Module):
         self.config = config
         self.blocking = blocking
         h = config.hidden
+        # one draw from the global RNG seeds every module's own stream, by the module's name:
+        # variants built after the same seed share the initial weights of the modules they
+        # have in common (AL+G12's decoders are full's), and the global RNG moves on alike
+        base = int(torch.randint(0, 2**62, (), dtype=torch.int64))
 
-        def stack(n: int) -> nn.ModuleList:
-            return nn.ModuleList(
-                GatedGraphAttention(
-                    h, config.heads, config.ffn_mult, config.dropout, config.message
-                )
-                for _ in range(n)
-            )
+        def attention(name: str) -> GatedGraphAttention:
+            return _build(base, name, lambda: GatedGraphAttention(
+                h, config.heads, config.ffn_mult, config.dropout, config.message
+            ))  # fmt: skip
 
-        self.agent_encoder = AgentEncoder(config)
-        self.lane_encoder = LaneEncoder(config)
-        self.edge_encoder = EdgeEncoder(config)
-        self.til = stack(config.til_layers if config.use_til else 0)
-        self.l2a = stack(config.l2a_layers if config.use_l2a else 0)
-        self.a2a = stack(config.a2a_layers if config.use_a2a else 0)
+        def stack(stage: str, n: int) -> nn.ModuleList:
+            return nn.ModuleList(attention(f"{stage}.{i}") for i in range(n))
+
+        self.agent_encoder = _build(base, "agent_encoder", lambda: AgentEncoder(config))
+        self.lane_encoder = _build(base, "lane_encoder", lambda: LaneEncoder(config))
+        self.edge_encoder = _build(base, "edge_encoder", lambda: EdgeEncoder(config))
+        self.til = stack("til", config.til_layers if config.use_til else 0)
+        self.l2a = stack("l2a", config.l2a_layers if config.use_l2a else 0)
+        self.a2a = stack("a2a", config.a2a_layers if config.use_a2a else 0)
         if config.a2a_closed_init:
             for layer in self.a2a:
                 assert isinstance(layer, GatedGraphAttention)
                 layer.start_closed(CLOSED_GATE_BIAS)
-        self.decoders = nn.ModuleDict({name: TrajectoryDecoder(config) for name in DECODER_NAMES})
+        self.decoders = nn.ModuleDict({
+            name: _build(base, f"decoders.{name}", lambda: TrajectoryDecoder(config))
+            for name in DECODER_NAMES
+        })  # fmt: skip
         self.register_buffer(
             "decoder_of_type", torch.tensor(DECODER_OF_TYPE, dtype=torch.int64), persistent=False
         )
