@@ -52,6 +52,15 @@ nearest senders), added to a copy of the fourth round's JSON::
         --runs full:a2a_closed full:a2a_none full:a2a_near8 \\
         --out docs/results_interaction/study5.json --markdown
 
+The sixth round: every module now draws its initial weights from a stream named after it
+(``sparmodel.model``), so the variants start alike; the three variants and the A2A cap again,
+into a fresh JSON (the earlier rounds' runs started from other weights)::
+
+    uv run python tools/interaction_study.py --steps 4000 --train-normal 400 --train-probes 400 \\
+        --heldout-normal 80 --heldout-probes 100 --seeds 0 1 2 --jobs 2 \\
+        --runs full AL+G12 AL+G2 full:a2a_near8 \\
+        --out docs/results_interaction/study6.json --markdown
+
 ``--probe FIELD=VALUE`` changes every family's preset (diagnostics; e.g. ``distractors=0,0``
 leaves the ego, the key agent and the SDC, so the ego hears two agents instead of 3-6).
 """
@@ -143,40 +152,19 @@ def build_split(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def _keep_edges(g: Any, relation: str, keep: np.ndarray, indptr: np.ndarray) -> Any:
-    """``g`` with ``relation`` cut to the edges ``keep`` (ascending, so the CSR order stays),
-    whose new row pointer is ``indptr``; every other relation is shared, not copied."""
-    from scenegraph import Relation
-
-    r = g.relations[relation]
-    cut = Relation(
-        r.src, r.dst, indptr.astype(r.indptr.dtype), r.indices[keep], spec=r.spec,
-        **{name: a[keep] for name, a in r.arrays.items()},
-    )  # fmt: skip
-    return dataclasses.replace(g, relations={**g.relations, relation: cut})
-
-
 def _without(graphs: list[Any], relation: str) -> list[Any]:
     """The graphs with no edge of ``relation`` (its stage then passes its input on)."""
-    none = np.zeros(0, dtype=np.int64)
-    return [_keep_edges(g, relation, none, np.zeros_like(g.relations[relation].indptr))
-            for g in graphs]  # fmt: skip
+    from scenegraph import keep_edges
+
+    return [keep_edges(g, relation, np.zeros(0, dtype=np.int64)) for g in graphs]
 
 
 def _nearest_a2a(graphs: list[Any], k: int) -> list[Any]:
-    """The graphs with each agent's A2A senders cut to its ``k`` nearest (by the distance in
-    the edge's ``dx, dy``; ties by CSR position), CSR order kept; other relations untouched."""
-    out = []
-    for g in graphs:
-        r = g.relations["A2A"]
-        deg = np.diff(r.indptr)
-        target = np.repeat(np.arange(deg.size), deg)
-        dist = np.hypot(r.arrays["attr"][:, 0], r.arrays["attr"][:, 1])
-        order = np.lexsort((dist, target))  # by target, then distance (stable)
-        rank = np.arange(order.size) - r.indptr[target[order]]
-        indptr = np.concatenate([[0], np.cumsum(np.minimum(deg, k))])
-        out.append(_keep_edges(g, "A2A", np.sort(order[rank < k]), indptr))
-    return out
+    """The graphs with each agent's A2A senders cut to its ``k`` nearest (what
+    ``GraphConfig(a2a_max_senders=k)`` builds: :func:`scenegraph.nearest_senders`)."""
+    from scenegraph import nearest_senders
+
+    return [nearest_senders(g, "A2A", k) for g in graphs]
 
 
 # --------------------------------------------------------------------------- scoring

@@ -61,8 +61,16 @@ def test_two_rank_step_equals_single_process_union(tmp_path):
     for n, p in model.named_parameters():  # all-reduced (clipped) gradients agree
         torch.testing.assert_close(ddp_result["grads"][n], p.grad, rtol=1e-5, atol=1e-7)
     moved = 0
+    grads = {n: p.grad for n, p in model.named_parameters()}
     for k, v in model.state_dict().items():
-        torch.testing.assert_close(ddp_result["state"][k], v, rtol=0, atol=1e-6)
+        after = ddp_result["state"][k]
+        # AdamW's first step moves a weight by lr * g / (|g| + eps): where |g| is within the
+        # gradients' tolerance of 0 its sign is rounding noise, so there both steps are only
+        # bounded by lr; elsewhere the two steps agree
+        sure = grads[k].abs() > 1e-6 if k in grads else torch.ones_like(v, dtype=torch.bool)
+        torch.testing.assert_close(after[sure], v[sure], rtol=0, atol=1e-6)
+        if not sure.all():
+            assert float((after[~sure] - v[~sure]).abs().max()) <= 2 * LR * (1 + 1e-3)
         moved += int(not torch.equal(v, initial[k]))
     assert moved > 10  # the step really changed the weights
     assert not os.environ.get("WORLD_SIZE")

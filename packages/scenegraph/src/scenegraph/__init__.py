@@ -20,6 +20,7 @@ Modules (one concept each)::
                the shard schema; building (concurrent, resumable); seals and scene checks
     verify     verify_caches (`scenegraph verify`: CRC-32C and structure of every shard)
     export     to_scipy, to_networkx, to_pyg
+    prune      keep_edges, nearest_senders: cut a relation of a built (or cached) graph
     cli        the `scenegraph` command (build, verify; stats and draw from inspect_commands)
 
 Public API (``from scenegraph import ...``; everything else is internal)::
@@ -28,7 +29,7 @@ Public API (``from scenegraph import ...``; everything else is internal)::
     EdgeKind, RELATIONS, collate, build_cache, write_shard, open_cache, GraphCache, CacheError,
     OnError, open_shard_file, batch_to_graph, read_manifest, SCHEMA_VERSION, verify_caches,
     VerifyReport, to_scipy, to_networkx, to_pyg, edge_counts, EDGE_COUNT_COLUMNS, compute_stats,
-    EdgeStats, Setting
+    EdgeStats, Setting, keep_edges, nearest_senders
 
 Names are imported on first use (PEP 562), so ``import scenegraph`` loads neither numpy nor
 pyarrow (and never torch). ``scenegraph.collate`` is the function even once the submodule of
@@ -60,6 +61,7 @@ if TYPE_CHECKING:
     from scenegraph.config import GraphConfig
     from scenegraph.export import to_networkx, to_pyg, to_scipy
     from scenegraph.graph import Check, GraphInvariantError, NodeSet, Relation, SceneGraph
+    from scenegraph.prune import keep_edges, nearest_senders
     from scenegraph.scene_input import SceneInput
     from scenegraph.schema import (
         RELATIONS,
@@ -93,6 +95,7 @@ _EXPORTS = {
         "scenegraph.schema",
     ),
     "SceneInput": "scenegraph.scene_input",
+    **dict.fromkeys(("keep_edges", "nearest_senders"), "scenegraph.prune"),
     **dict.fromkeys(
         ("EDGE_COUNT_COLUMNS", "EdgeStats", "Setting", "compute_stats", "edge_counts"),
         "scenegraph.stats",
@@ -131,6 +134,8 @@ __all__ = [
     "collate",
     "compute_stats",
     "edge_counts",
+    "keep_edges",
+    "nearest_senders",
     "open_cache",
     "open_shard_file",
     "read_manifest",

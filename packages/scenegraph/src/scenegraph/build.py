@@ -25,6 +25,7 @@ from scenegraph.geometry import edge_attr
 from scenegraph.graph import EdgeKind, NodeSet, Relation, SceneGraph
 from scenegraph.kdtree import align_agents, lane_query_points
 from scenegraph.lanes import build_pieces, concat_polylines, fill_degenerate_headings
+from scenegraph.prune import nearest_senders
 from scenegraph.reach import expand, reach_matrix
 from scenegraph.scene_input import SceneInput
 from scenegraph.schema import SCHEMA
@@ -136,7 +137,7 @@ def build_scene_graph(
         "L2A": _relation("lane", "agent", l2a_indptr, l2a_indices, None, lp, ap),
         "A2A": _relation("agent", "agent", a2a_indptr, a2a_indices, None, ap, ap),
     }
-    return SceneGraph(
+    graph = SceneGraph(
         scenario_ids=(scene.scenario_id,),
         agents=agents,
         lanes=lanes,
@@ -144,3 +145,6 @@ def build_scene_graph(
         agent_scene=np.zeros(na, np.int32),
         lane_scene=np.zeros(nl, np.int32),
     )
+    if cfg.a2a_max_senders is None:
+        return graph
+    return nearest_senders(graph, "A2A", cfg.a2a_max_senders)

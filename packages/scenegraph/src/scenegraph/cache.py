@@ -246,6 +246,8 @@ def rebuild_command(cache: Location, manifest: dict[str, Any]) -> str:
             flags = f" --radius {cfg.radius:g} --strategy {shlex.quote(cfg.strategy or '-')}"
             if cfg.max_lane_length is not None:
                 flags += f" --max-lane-length {cfg.max_lane_length:g}"
+            if cfg.a2a_max_senders is not None:
+                flags += f" --a2a-max-senders {cfg.a2a_max_senders}"
     return f"scenegraph build {shlex.quote(str(src))} --out {shlex.quote(str(parent_of(cache)))}{flags}"
 
 

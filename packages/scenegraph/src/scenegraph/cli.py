@@ -47,6 +47,9 @@ def build_cmd(
     max_lane_length: float | None = typer.Option(
         None, help="cut lanes longer than this (m) into pieces; default: no cut"
     ),
+    a2a_max_senders: int | None = typer.Option(
+        None, help="keep each agent's K nearest A2A senders; default: all the reach gives"
+    ),
     workers: int = typer.Option(
         1, min=1, help="parallel processes (one shard each), or the CPUs of a local Ray"
     ),
@@ -84,7 +87,11 @@ def build_cmd(
 
     try:
         cfg = GraphConfig.preset(
-            preset, radius=radius, strategy=strategy, max_lane_length=max_lane_length
+            preset,
+            radius=radius,
+            strategy=strategy,
+            max_lane_length=max_lane_length,
+            a2a_max_senders=a2a_max_senders,
         )
     except (ValueError, TypeError) as e:
         raise typer.BadParameter(str(e)) from e

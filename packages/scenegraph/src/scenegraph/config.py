@@ -40,6 +40,11 @@ class GraphConfig:
     * ``lane_points``: points per lane node after arc-length resampling (``T_h + 1 = 11``).
     * ``history_steps``: agent history length ending at the current step (``T_h + 1 = 11``).
     * ``future_steps``: future targets after the current step (``T_f = 80``).
+    * ``a2a_max_senders`` (``None`` or >= 1): keep only each agent's this many nearest A2A
+      senders (by the edge's ``|dx, dy|``, the distance now; ties to the lower agent index).
+      ``None`` (the paper's graph) keeps every agent the lane reach gives. A busy scene makes
+      A2A nearly complete (every visible agent hears about 44 of 46 in the synthetic ``small``
+      scenes); the cap keeps the nearest (its effect on the model: docs/results.md, fifth round).
     """
 
     radius: float = 30.0
@@ -48,6 +53,7 @@ class GraphConfig:
     lane_points: int = 11
     history_steps: int = 11
     future_steps: int = 80
+    a2a_max_senders: int | None = None
 
     def __post_init__(self) -> None:
         radius = float(self.radius)
@@ -82,6 +88,12 @@ class GraphConfig:
             raise ValueError(f"GraphConfig.history_steps must be >= 1, got {self.history_steps}")
         if self.future_steps < 0:
             raise ValueError(f"GraphConfig.future_steps must be >= 0, got {self.future_steps}")
+        k = self.a2a_max_senders
+        if k is not None:
+            if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+                raise ValueError(
+                    f"GraphConfig.a2a_max_senders must be an integer >= 1 or None, got {k!r}"
+                )
 
     # ------------------------------------------------------------------ presets
     @staticmethod
@@ -102,7 +114,12 @@ class GraphConfig:
 
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """The fields; ``a2a_max_senders`` only when set, so a config (and a cache's manifest
+        and hash) without the cap reads as it did before the field existed."""
+        d = asdict(self)
+        if d["a2a_max_senders"] is None:
+            del d["a2a_max_senders"]
+        return d
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> GraphConfig:
@@ -122,7 +139,8 @@ class GraphConfig:
 
     def describe(self) -> str:
         cut = "no cut" if self.max_lane_length is None else f"cut {self.max_lane_length:g} m"
-        return f"radius {self.radius:g} m, strategy {self.strategy!r}, {cut}"
+        cap = "" if self.a2a_max_senders is None else f", A2A {self.a2a_max_senders} nearest"
+        return f"radius {self.radius:g} m, strategy {self.strategy!r}, {cut}{cap}"
 
 
 PRESETS: dict[str, GraphConfig] = {

@@ -110,3 +110,17 @@ def transpose(m: CSR, num_cols: int) -> CSR:
     """Structure of ``M^T`` (``M`` has ``num_cols`` columns)."""
     rows, cols = _pairs(m)
     return csr_of_pairs(cols, rows, num_cols, m[0].shape[0] - 1)
+
+
+def nearest_per_row(indptr: I64, dist: npt.NDArray[np.floating], k: int) -> tuple[I64, I64]:
+    """Keep each row's ``k`` entries of smallest ``dist`` (``[E]``; ties by position in the
+    row): ``(new indptr [R + 1], kept entries [E'] ascending)``, so the kept entries of a
+    sorted CSR stay sorted. One lexsort, no loop over rows."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    deg = np.diff(indptr)
+    row = np.repeat(np.arange(deg.size, dtype=np.int64), deg)
+    order = np.lexsort((dist, row))  # by row, then distance; lexsort is stable
+    rank = np.arange(order.size, dtype=np.int64) - indptr[row[order]]
+    kept_ptr = np.concatenate([[0], np.cumsum(np.minimum(deg, k))]).astype(np.int64)
+    return kept_ptr, np.sort(order[rank < k])
