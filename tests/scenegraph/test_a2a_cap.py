@@ -97,35 +97,18 @@ def test_build_cli_takes_the_cap_and_refuses_a_bad_one(tmp_path) -> None:  # typ
 
     src = tmp_path / "a.tfrecord"
     write_records(src, [encode_scenario(random_scenario(s, num_agents=12)) for s in range(2)])
-    res = CliRunner().invoke(
-        cli.app,
-        [
-            "build",
-            str(src),
-            "--out",
-            str(tmp_path / "c"),
-            "--a2a-max-senders",
-            "2",
-            "--no-progress",
-        ],
-    )
+
+    def build(cap: str):  # type: ignore[no-untyped-def]
+        args = ["build", str(src), "--out", str(tmp_path / "c"), "--a2a-max-senders", cap]
+        return CliRunner().invoke(cli.app, [*args, "--no-progress"])
+
+    res = build("2")
     assert res.exit_code == 0, res.output
     assert "A2A 2 nearest" in res.output
     cache = open_cache(tmp_path / "c", GraphConfig(a2a_max_senders=2))
     assert len(cache) == 2
     assert all(int(np.diff(g.relations["A2A"].indptr).max(initial=0)) <= 2 for g in cache)
-    bad = CliRunner().invoke(
-        cli.app,
-        [
-            "build",
-            str(src),
-            "--out",
-            str(tmp_path / "c"),
-            "--a2a-max-senders",
-            "0",
-            "--no-progress",
-        ],
-    )
+    bad = build("0")
     assert bad.exit_code == 2 and "a2a_max_senders must be an integer >= 1" in bad.output
 
 

@@ -12,8 +12,7 @@ predict them; they still get a trajectory so every agent row is filled).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -29,18 +28,12 @@ from sparmodel.encoders import AgentEncoder, EdgeEncoder, LaneEncoder, mlp
 _M = TypeVar("_M", bound=nn.Module)
 
 
-@contextmanager
-def _init_stream(base: int, name: str) -> Iterator[None]:
-    """Draw the parameters built inside from a random stream of their own, seeded by
-    ``(base, name)``, and leave the global torch RNG where it was."""
+def _build(base: int, name: str, make: Callable[[], _M]) -> _M:
+    """``make()`` with its parameters drawn from a random stream of their own, seeded by
+    ``(base, name)``; the global torch RNG is left where it was."""
     digest = hashlib.blake2b(f"{base}/{name}".encode(), digest_size=8).digest()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int.from_bytes(digest, "little") >> 1)
-        yield
-
-
-def _build(base: int, name: str, make: Callable[[], _M]) -> _M:
-    with _init_stream(base, name):
         return make()
 
 
