@@ -22,7 +22,13 @@ Per trained model it also measures:
   the current one) of the predicted modes and of the ground truth, and the spread of the six
   endpoints (mean pairwise distance at 8 s);
 * with mode scores, next to the best-of-six metrics, the ADE / FDE / miss rate of the
-  highest-scored mode alone (``top1_*``, :func:`sparmodel.metrics.top_modes`).
+  highest-scored mode alone (``top1_*``, :func:`sparmodel.metrics.top_modes`);
+* every metric also per probe outcome (``"queue/reacts"``, ``"queue/free"``, ...: the key
+  agent forces the ego's reaction, ``ProbeScene.interacts``, or it does not), so that a family's
+  error can be told apart into "missed the reaction" and "reacted for nothing".
+
+``--keep-runs DIR`` keeps each run's training folder (``DIR/<run>_seed<k>/last.pt``, loaded by
+``sparmodel.load_model``) for diagnostics after the study.
 
 Runs execute ``--jobs`` at a time in forked worker processes (one torch thread each) that share
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
@@ -61,6 +67,15 @@ into a fresh JSON (the earlier rounds' runs started from other weights)::
         --runs full AL+G12 AL+G2 full:a2a_near8 \\
         --out docs/results_interaction/study6.json --markdown
 
+The sixth round's seeds 3-5 for the three variants (scored per outcome, weights kept), into a
+copy of its JSON::
+
+    cp docs/results_interaction/study6.json docs/results_interaction/study7.json
+    uv run python tools/interaction_study.py --steps 4000 --train-normal 400 --train-probes 400 \\
+        --heldout-normal 80 --heldout-probes 100 --seeds 3 4 5 --jobs 2 \\
+        --runs full AL+G12 AL+G2 --out docs/results_interaction/study7.json \\
+        --keep-runs runs/study7 --markdown
+
 ``--probe FIELD=VALUE`` changes every family's preset (diagnostics; e.g. ``distractors=0,0``
 leaves the ego, the key agent and the SDC, so the ego hears two agents instead of 3-6).
 """
@@ -83,6 +98,10 @@ from _study import mean_std, save_json, setup_lines
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
+#: a probe's outcome: its key agent forces the reaction (``ProbeScene.interacts``) or not
+OUTCOMES = ("reacts", "free")
+#: the per-outcome groups scored next to the families (``"queue/reacts"``, ...)
+OUTCOME_GROUPS = tuple(f"{f}/{o}" for f in FAMILIES for o in OUTCOMES)
 RUNS = ("full", "AL+G12", "AL+G2")
 #: the results JSON's collections that concurrent studies into one ``--out`` add to
 MERGED = ("runs", "wall_s")
@@ -189,10 +208,11 @@ def score(preds: Any, part: dict[str, Any], top1: bool = False) -> dict[str, Any
     from sparmodel import evaluate_predictions
 
     out: dict[str, Any] = {}
-    scns, groups = part["scenarios"], part["groups"]
-    for name in (*GROUPS, "overall"):
-        keep = {s.scenario_id for s, g in zip(scns, groups, strict=True)
-                if name in ("overall", g)}  # fmt: skip
+    scns = part["scenarios"]
+    labels = [_labels(g, p) for g, p in zip(part["groups"], part.get("probes")
+                                               or [None] * len(scns), strict=True)]  # fmt: skip
+    for name in (*GROUPS, *OUTCOME_GROUPS, "overall"):
+        keep = {s.scenario_id for s, lab in zip(scns, labels, strict=True) if name in lab}
         if not keep:
             continue
         mm = evaluate_predictions(_subset(preds, keep), [s for s in scns if s.scenario_id in keep],
@@ -207,6 +227,13 @@ def score(preds: Any, part: dict[str, Any], top1: bool = False) -> dict[str, Any
             t8 = next(r for r in one.by_horizon if r.horizon_s == 8)
             out[name].update(top1_ade=t8.min_ade, top1_fde=t8.min_fde, top1_miss_rate=t8.miss_rate)
     return out
+
+
+def _labels(group: str, probe: Any) -> tuple[str, ...]:
+    """The groups a scene is scored in: its own, its outcome's (probes), and ``overall``."""
+    if probe is None:
+        return (group, "overall")
+    return (group, f"{group}/{OUTCOMES[0] if probe.interacts else OUTCOMES[1]}", "overall")
 
 
 def _top1(preds: Any) -> Any:
@@ -310,9 +337,9 @@ def oracle_and_cv(part: dict[str, Any], probe: list[str] | None = None) -> dict[
         steps=np.asarray(STEPS_10HZ, np.int16),
     )  # fmt: skip
     probe_part = {k: [v for v, p in zip(part[k], part["probes"], strict=True) if p]
-                  for k in ("scenarios", "groups")}  # fmt: skip
+                  for k in ("scenarios", "groups", "probes")}  # fmt: skip
     orc = score(oracle, probe_part)
-    return {"cv": cv, "oracle": {k: v for k, v in orc.items() if k in FAMILIES}}
+    return {"cv": cv, "oracle": {k: v for k, v in orc.items() if k != "overall"}}
 
 
 # --------------------------------------------------------------------------- runs
@@ -432,19 +459,30 @@ def _model_config(run: str, preset: str, overrides: dict[str, Any]) -> Any:
     return ModelConfig.preset(preset, variant=variant, **fields)
 
 
+def run_folder(keep: Path, run: str, seed: int) -> Path:
+    """Where ``--keep-runs`` keeps a run's training folder (``last.pt`` holds its weights)."""
+    return keep / f"{run.replace(':', '_').replace('+', '_')}_seed{seed}"
+
+
 def _train(
     run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
-    overrides: dict[str, Any],
+    overrides: dict[str, Any], keep: Path | None = None,
 ) -> Any:  # fmt: skip
     """``sparmodel.train`` (the demo's CPU recipe) for ``steps`` steps on the training graphs
-    in memory, in a temporary run folder; returns (model in eval mode, history)."""
+    in memory, in a temporary run folder or, with ``keep``, in :func:`run_folder` (kept);
+    returns (model in eval mode, history)."""
+    import contextlib
     import tempfile
 
     from sparmodel import SceneDataset, TrainConfig, TrainHistory, train
 
     variant, fields = _model_fields(run, overrides)
     hist = TrainHistory()
-    with tempfile.TemporaryDirectory(prefix="interaction_study_") as tmp:
+    folder: contextlib.AbstractContextManager[Any] = (
+        contextlib.nullcontext(str(run_folder(keep, run, seed))) if keep is not None
+        else tempfile.TemporaryDirectory(prefix="interaction_study_")
+    )  # fmt: skip
+    with folder as tmp:
         cfg = TrainConfig.cpu_budget(
             "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
             max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
@@ -456,7 +494,7 @@ def _train(
 
 def train_and_score(
     run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
-    overrides: dict[str, Any],
+    overrides: dict[str, Any], keep: Path | None = None,
 ) -> dict:  # fmt: skip
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
@@ -465,7 +503,7 @@ def train_and_score(
     torch.set_num_threads(1)
     he = {**_DATA["heldout"], "graphs": run_graphs(run, _DATA["heldout"]["graphs"])}
     t0 = time.perf_counter()
-    model, hist = _train(run, seed, steps, batch, lr, preset, overrides)
+    model, hist = _train(run, seed, steps, batch, lr, preset, overrides, keep)
     train_s = time.perf_counter() - t0
     preds = predict_all(model, he["graphs"], 8)
     rec: dict[str, Any] = {
@@ -530,6 +568,9 @@ def main(argv: list[str] | None = None) -> int:
                     "distractors=0,0: no vehicles besides the ego, the key agent and the SDC)")  # fmt: skip
     ap.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     ap.add_argument("--out", type=Path, default=Path("docs/results_interaction/study.json"))
+    ap.add_argument("--keep-runs", type=Path, default=None, metavar="DIR",
+                    help="keep each run's training folder in DIR/<run>_seed<k> (its last.pt "
+                    "loads with sparmodel.load_model; diagnostics)")  # fmt: skip
     ap.add_argument("--markdown", action="store_true", help="print the result tables")
     ap.add_argument("--only-markdown", action="store_true", help="print tables, train nothing")
     args = ap.parse_args(argv)
@@ -561,7 +602,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     _DATA.update(build_split(args))
     print(f"data + graphs: {time.perf_counter() - t0:.0f} s", flush=True)
-    if data.get("reference") is None:
+    ref = data.get("reference")
+    if ref is None or not any(g in ref["cv"] for g in OUTCOME_GROUPS):  # older JSON: add them
         data["reference"] = oracle_and_cv(_DATA["heldout"], args.probe)
         save_json(args.out, data, merge=MERGED)
     # the three variants first (seed by seed), the decoder option last
@@ -573,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
         futs = {
             pool.submit(train_and_score, r, s, args.steps, args.batch_scenes, args.lr,
-                        args.preset, overrides): (r, s)
+                        args.preset, overrides, args.keep_runs): (r, s)
             for r, s in todo
         }  # fmt: skip
         for k, fut in enumerate(as_completed(futs)):
@@ -638,6 +680,7 @@ def markdown(data: dict[str, Any]) -> str:
         lines.append("Objects per column: " + ", ".join(
             f"{c} {ref['cv'][c]['objects']}" for c in cols) + ".")  # fmt: skip
         lines.append("")
+    lines += outcome_lines(runs, names, ref, fams)
     lines += ["### Messages removed at inference (minFDE@8s, m; mean over seeds)", "",
               "| model | removed | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
     for r in names:
@@ -704,6 +747,45 @@ def markdown(data: dict[str, Any]) -> str:
     lines += paired_gaps(runs, cols)
     lines += setup_lines(data)
     return "\n".join(lines)
+
+
+def outcome_lines(
+    runs: list[dict[str, Any]], names: list[str], ref: dict[str, Any], fams: tuple[str, ...]
+) -> list[str]:
+    """Table lines: per probe family, minFDE@8s (mean over seeds) on the scenes whose key agent
+    forces the reaction / does not (:data:`OUTCOMES`), for the references, every run, its
+    most likely mode and its runs with messages removed; runs scored before the split are left
+    out."""
+    have = [x for x in runs if any(g in x["metrics"] for g in OUTCOME_GROUPS)]
+    if not have or not fams:
+        return []
+    lines = ["### By outcome: minFDE@8s (m) where the key agent forces the reaction / where it "
+             "does not, mean over seeds", "",
+             "| predictor | seeds | " + " | ".join(fams) + " |", "|---|---|" + "---|" * len(fams)]  # fmt: skip
+
+    def cells(metrics: list[dict[str, Any]], key: str) -> str:
+        return " | ".join(" / ".join(
+            f"{np.mean([m[f'{f}/{o}'][key] for m in metrics]):.2f}" if all(
+                f"{f}/{o}" in m for m in metrics) else "-" for o in OUTCOMES)
+            for f in fams)  # fmt: skip
+
+    for label, src in (("constant velocity", "cv"), ("probe oracle (1 mode)", "oracle")):
+        if ref and any(g in ref.get(src, {}) for g in OUTCOME_GROUPS):
+            lines.append(f"| {label} | - | {cells([ref[src]], 'min_fde')} |")
+    for r in names:
+        sel = sorted((x for x in have if x["run"] == r), key=lambda x: x["seed"])
+        if not sel:
+            continue
+        seeds = ",".join(str(x["seed"]) for x in sel)
+        lines.append(f"| {r} | {seeds} | {cells([x['metrics'] for x in sel], 'min_fde')} |")
+        if "top1_fde" in sel[0]["metrics"]["overall"]:
+            lines.append(f"| {r} (top-1) | {seeds} | "
+                         f"{cells([x['metrics'] for x in sel], 'top1_fde')} |")  # fmt: skip
+        for name in ("no_A2A", "no_TiL"):
+            if name in sel[0]["ablate"]:
+                lines.append(f"| {r}, {name[3:]} removed | {seeds} | "
+                             f"{cells([x['ablate'][name] for x in sel], 'min_fde')} |")  # fmt: skip
+    return [*lines, ""]
 
 
 #: the variant pairs whose per-seed differences the targets of issue 13 are about

@@ -191,3 +191,63 @@ def test_bad_run_names_are_refused_in_one_line_before_any_work(run: str, message
     with pytest.raises(SystemExit, match=message):
         tool.main(["--runs", run, "--out", "/nonexistent/never-written.json"])
     tool.check_run("full:bezier+a2a_near8")  # a good name passes
+
+
+def test_probes_are_scored_per_outcome_and_the_family_is_their_object_weighted_mean() -> None:
+    tool = _study_tool()
+    from sparmodel import constant_velocity_predictions
+    from womd_io import SynthConfig, generate_scenario
+
+    cfg = ProbeConfig.preset("queue")
+    probes = [generate_probe(0, cfg, i, interacts=i % 3 == 0) for i in range(6)]
+    normal = generate_scenario(0, SynthConfig.preset("small"), index=0)
+    scenarios = [normal, *(p.scenario for p in probes)]
+    part = {"scenarios": scenarios, "groups": ["normal", *("queue" for _ in probes)],
+            "probes": [None, *probes]}  # fmt: skip
+    out = tool.score(constant_velocity_predictions(scenarios), part)
+    reacts, free, fam = out["queue/reacts"], out["queue/free"], out["queue"]
+    assert (reacts["objects"], free["objects"], fam["objects"]) == (2, 4, 6)
+    assert fam["min_fde"] == pytest.approx((2 * reacts["min_fde"] + 4 * free["min_fde"]) / 6)
+    # constant velocity runs into the stopped or slow leader, and is right behind a fast one
+    assert reacts["min_fde"] > 10.0 * free["min_fde"] and free["min_fde"] < 2.0
+    assert not any(k.startswith("normal/") for k in out) and "yield/reacts" not in out
+    # a part without probes (the oracle's) is scored per group only
+    plain = tool.score(constant_velocity_predictions(scenarios[:1]),
+                       {"scenarios": scenarios[:1], "groups": ["normal"]})  # fmt: skip
+    assert set(plain) == {"normal", "overall"}
+
+
+def test_outcome_table_lists_runs_scored_per_outcome_and_skips_older_runs() -> None:
+    tool = _study_tool()
+
+    def rec(seed: int, reacts: float) -> dict:
+        m = {"overall": {"min_fde": 1.0}, "queue/reacts": {"min_fde": reacts},
+             "queue/free": {"min_fde": 0.5}}  # fmt: skip
+        return {"run": "AL+G2", "seed": seed, "metrics": m, "ablate": {}}
+
+    old = {"run": "AL+G2", "seed": 9, "metrics": {"overall": {"min_fde": 1.0}}, "ablate": {}}
+    lines = tool.outcome_lines([rec(3, 2.0), rec(4, 3.0), old], ["AL+G2"], {}, ("queue",))
+    assert lines[2:] == ["| predictor | seeds | queue |", "|---|---|---|",
+                         "| AL+G2 | 3,4 | 2.50 / 0.50 |", ""]  # fmt: skip
+    assert tool.outcome_lines([old], ["AL+G2"], {}, ("queue",)) == []
+
+
+def test_keep_runs_keeps_a_run_folder_whose_last_checkpoint_is_the_trained_model(
+    tmp_path: Path,
+) -> None:
+    tool = _study_tool()
+    from sparmodel import load_model
+
+    graphs = [build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario,
+                                GraphConfig.preset("paper")) for i in range(2)]  # fmt: skip
+    tool._DATA["train"] = {"graphs": graphs}
+    try:
+        model, hist = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
+    finally:
+        tool._DATA.clear()
+    folder = tool.run_folder(tmp_path, "full:a2a_near8", 0)
+    assert folder.name == "full_a2a_near8_seed0" and len(hist.step) == 1
+    kept, cfg = load_model(folder / "last.pt")
+    assert cfg == model.config
+    for name, value in model.state_dict().items():
+        assert torch.equal(kept.state_dict()[name], value), name
