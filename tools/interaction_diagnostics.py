@@ -19,6 +19,17 @@ Two checks (issue 13, docs/results.md "Diagnostics"):
   speed; steps since it was seen). Reported: held-out endpoint error at 8 s of the best of
   six modes (minFDE) and of the highest-scored mode (top-1), per family.
 
+* ``reaction``: how much of the ego's reaction to the key agent a trained model predicts.
+  Each held-out probe is generated twice, with the key agent forcing the reaction and not
+  (``generate_probe(..., interacts=True / False)``: every other draw, the ego's history and the
+  map alike), and the ego's 8 s travel (distance of the 8 s position from the current one) is
+  compared: the truth's ``free - reacts`` difference against the model's, for the
+  score-weighted mean over the modes and for the most likely mode. A model that ignores the
+  key agent predicts the same in both scenes (ratio 0, exactly so for ``AL+G2``, which has no
+  path from agents); one that reads it as the truth does, ratio 1. Best-of-six errors cannot
+  show this (a hedge over both outcomes scores well on both). Models are ``last.pt`` files, e.g.
+  the folders that ``interaction_study.py --keep-runs`` keeps.
+
 Example::
 
     uv run python tools/interaction_diagnostics.py edges --families queue occluded_leader
@@ -26,6 +37,8 @@ Example::
         occluded_leader
     uv run python tools/interaction_diagnostics.py mlp --families queue occluded_leader \\
         --train-probes 400 --steps 300
+    uv run python tools/interaction_diagnostics.py reaction --families queue yield crosswalk \\
+        occluded_leader --models runs/study7/*/last.pt --out reaction.json
 """
 
 from __future__ import annotations
@@ -33,6 +46,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -235,6 +249,87 @@ def cmd_mlp(args: argparse.Namespace) -> None:
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
 
 
+def _travel(trajectories: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``[..., T, 2]`` global positions -> ``[...]`` distance of the last one from ``start``."""
+    return np.hypot(*(trajectories[..., -1, :] - start).T).T
+
+
+def reaction_pairs(family: str, seed: int, n: int) -> dict[bool, list[tuple[Any, Any]]]:
+    """Probes ``0..n-1`` of ``seed`` generated both ways: ``interacts`` -> [(probe, graph)]."""
+    from scenegraph import GraphConfig, build_scene_graph
+    from womd_io import ProbeConfig, generate_probe
+
+    gcfg, cfg = GraphConfig.preset("paper"), ProbeConfig.preset(family)
+    out: dict[bool, list[tuple[Any, Any]]] = {}
+    for inter in (True, False):
+        probes = [generate_probe(seed, cfg, i, interacts=inter) for i in range(n)]
+        out[inter] = [(p, build_scene_graph(p.scenario, gcfg)) for p in probes]
+    return out
+
+
+def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, float]:
+    """The mean ``free - reacts`` 8 s travel of the ego (m): ``truth``, ``mean`` (score-weighted
+    over the modes), ``top1`` (the most likely mode), and ``mean_ratio`` / ``top1_ratio``, the
+    model's share of the truth's difference."""
+    from sparmodel import predict_all
+
+    travel: dict[str, dict[bool, np.ndarray]] = {"truth": {}, "mean": {}, "top1": {}}
+    for inter, rows in pairs.items():
+        preds = predict_all(model, [g for _, g in rows], 8)
+        tr = [p.scenario.tracks for p, _ in rows]
+        cur = [p.scenario.current_time_index for p, _ in rows]
+        start = np.stack([t.xy()[p.ego, c] for t, (p, _), c in zip(tr, rows, cur, strict=True)])
+        truth = np.stack(
+            [t.xy()[p.ego, c + 80] for t, (p, _), c in zip(tr, rows, cur, strict=True)]
+        )
+        assert preds.trajectories.shape[0] == len(rows), "one prediction per probe (its ego)"
+        modes = _travel(preds.trajectories, start[:, None])  # [n, M]
+        w = preds.scores / preds.scores.sum(1, keepdims=True)
+        travel["truth"][inter] = np.hypot(*(truth - start).T)
+        travel["mean"][inter] = (w * modes).sum(1)
+        travel["top1"][inter] = modes[np.arange(len(rows)), preds.scores.argmax(1)]
+    out = {k: float(np.mean(v[False] - v[True])) for k, v in travel.items()}
+    out.update({f"{k}_ratio": out[k] / out["truth"] for k in ("mean", "top1")})
+    return out
+
+
+def cmd_reaction(args: argparse.Namespace) -> None:
+    import re
+
+    from sparmodel import load_model
+
+    pairs = {f: reaction_pairs(f, args.seed, args.heldout_probes) for f in args.families}
+    result: dict[str, Any] = {}
+    for path in args.models:
+        model, _ = load_model(path)
+        label = Path(path).parent.name
+        result[label] = {f: reaction(model, pairs[f]) for f in args.families}
+        print(label, " ".join(f"{f} {r['mean_ratio']:.3f}/{r['top1_ratio']:.3f}"
+                              for f, r in result[label].items()), flush=True)  # fmt: skip
+    groups: dict[str, list[str]] = {}
+    for label in result:
+        groups.setdefault(re.sub(r"_seed\d+$", "", label), []).append(label)
+    print("\n| model | runs | " + " | ".join(args.families) + " |")
+    print("|---|---|" + "---|" * len(args.families))
+    for name, labels in groups.items():
+        cells = []
+        for f in args.families:
+            m = [result[lab][f]["mean_ratio"] for lab in labels]
+            t = [result[lab][f]["top1_ratio"] for lab in labels]
+            cells.append(f"{np.mean(m):.3f} ± {np.std(m, ddof=1) if len(m) > 1 else 0:.3f} / "
+                         f"{np.mean(t):.3f} ± {np.std(t, ddof=1) if len(t) > 1 else 0:.3f}")  # fmt: skip
+        print(f"| {name} | {len(labels)} | " + " | ".join(cells) + " |")
+    truth = {f: next(iter(result.values()))[f]["truth"] for f in args.families} if result else {}
+    print("truth free - reacts (m): " + ", ".join(f"{f} {v:.1f}" for f, v in truth.items()))
+    if args.out:
+        setup = {
+            "families": args.families,
+            "seed": args.seed,
+            "heldout_probes": args.heldout_probes,
+        }
+        Path(args.out).write_text(json.dumps({"models": result, "setup": setup}, indent=1))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -250,12 +345,19 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--steps", type=int, default=300)
     m.add_argument("--batch", type=int, default=8, help="egos per step")
     m.add_argument("--out", default=None, help="JSON file for the result")
-    for p in (e, h, m):
+    r = sub.add_parser("reaction", help="share of the ego's reaction a trained model predicts")
+    r.add_argument("--models", nargs="+", required=True, help="checkpoints (last.pt)")
+    r.add_argument("--heldout-probes", type=int, default=100, help="probe pairs per family")
+    r.add_argument("--out", default=None, help="JSON file for the result")
+    for p in (e, h, m, r):
         p.add_argument("--families", nargs="+", default=["queue", "occluded_leader"],
                        choices=FAMILIES)  # fmt: skip
-        p.add_argument("--seed", type=int, default=0)
+        # the interaction study's held-out scenes are data seed + 1000
+        p.add_argument("--seed", type=int, default=1000 if p is r else 0)
     args = ap.parse_args(argv)
-    {"edges": cmd_edges, "hedge": cmd_hedge, "mlp": cmd_mlp}[args.cmd](args)
+    {"edges": cmd_edges, "hedge": cmd_hedge, "mlp": cmd_mlp, "reaction": cmd_reaction}[args.cmd](
+        args
+    )
     return 0
 
 
