@@ -469,8 +469,9 @@ def _train(
     overrides: dict[str, Any], keep: Path | None = None,
 ) -> Any:  # fmt: skip
     """``sparmodel.train`` (the demo's CPU recipe) for ``steps`` steps on the training graphs
-    in memory, in a temporary run folder or, with ``keep``, in :func:`run_folder` (kept);
-    returns (model in eval mode, history)."""
+    in memory, in a temporary run folder or, with ``keep``, in :func:`run_folder` (kept; a
+    folder that holds ``last.pt``, e.g. of a killed study, resumes from it, bit-exact);
+    returns (model in eval mode, history of the steps run here)."""
     import contextlib
     import tempfile
 
@@ -486,6 +487,7 @@ def _train(
         cfg = TrainConfig.cpu_budget(
             "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
             max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
+            resume=(Path(tmp) / "last.pt").exists(),
         )  # fmt: skip
         graphs = training_graphs(run, run_graphs(run, _DATA["train"]["graphs"]))
         model = train(cfg, SceneDataset(graphs), on_step=hist.on_step).model

@@ -243,8 +243,13 @@ def test_keep_runs_keeps_a_run_folder_whose_last_checkpoint_is_the_trained_model
     tool._DATA["train"] = {"graphs": graphs}
     try:
         model, hist = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
+        # a second study (e.g. after a kill) resumes the kept run instead of refusing its folder
+        again, rest = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
     finally:
         tool._DATA.clear()
+    assert len(rest.step) == 0
+    for name, value in model.state_dict().items():
+        assert torch.equal(again.state_dict()[name], value), name
     folder = tool.run_folder(tmp_path, "full:a2a_near8", 0)
     assert folder.name == "full_a2a_near8_seed0" and len(hist.step) == 1
     kept, cfg = load_model(folder / "last.pt")
