@@ -269,11 +269,17 @@ def reaction_pairs(family: str, seed: int, n: int) -> dict[bool, list[tuple[Any,
 
 def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, float]:
     """The mean ``free - reacts`` 8 s travel of the ego (m): ``truth``, ``mean`` (score-weighted
-    over the modes), ``top1`` (the most likely mode), and ``mean_ratio`` / ``top1_ratio``, the
-    model's share of the truth's difference."""
+    over the modes), ``top1`` (the most likely mode), ``shortest`` (the mode that travels least),
+    and ``mean_ratio`` / ``top1_ratio``, the model's share of the truth's difference; also each
+    one's mean travel per outcome (``truth_reacts``, ``mean_free``, ...)."""
     from sparmodel import predict_all
 
-    travel: dict[str, dict[bool, np.ndarray]] = {"truth": {}, "mean": {}, "top1": {}}
+    travel: dict[str, dict[bool, np.ndarray]] = {
+        "truth": {},
+        "mean": {},
+        "top1": {},
+        "shortest": {},
+    }
     for inter, rows in pairs.items():
         preds = predict_all(model, [g for _, g in rows], 8)
         tr = [p.scenario.tracks for p, _ in rows]
@@ -288,7 +294,10 @@ def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, 
         travel["truth"][inter] = np.hypot(*(truth - start).T)
         travel["mean"][inter] = (w * modes).sum(1)
         travel["top1"][inter] = modes[np.arange(len(rows)), preds.scores.argmax(1)]
+        travel["shortest"][inter] = modes.min(1)
     out = {k: float(np.mean(v[False] - v[True])) for k, v in travel.items()}
+    for k, v in travel.items():
+        out.update({f"{k}_reacts": float(np.mean(v[True])), f"{k}_free": float(np.mean(v[False]))})
     out.update({f"{k}_ratio": out[k] / out["truth"] for k in ("mean", "top1")})
     return out
 

@@ -51,6 +51,8 @@ def test_a_model_without_a_path_from_agents_shows_no_reaction_and_full_shows_som
     r = tool.reaction(blind, queue_pairs)
     assert r["truth"] > 10.0  # the ego stops behind the stopped or slow leader
     assert r["mean"] == 0.0 and r["top1"] == 0.0 and r["mean_ratio"] == 0.0
+    assert r["truth"] == pytest.approx(r["truth_free"] - r["truth_reacts"])
+    assert r["shortest_reacts"] <= r["mean_reacts"] and r["shortest_free"] <= r["mean_free"]
     torch.manual_seed(0)
     full = SparSceneModel(ModelConfig.preset("tiny", variant="full", mode_scores=True)).eval()
     r = tool.reaction(full, queue_pairs)
