@@ -1,6 +1,6 @@
 """Diagnostics of the interaction probes: is the probe solvable from the graph, and how fast?
 
-Two checks (issue 13, docs/results.md "Diagnostics"):
+Four checks (issue 13, docs/results.md "Diagnostics" and the seventh round):
 
 * ``edges``: for a few probe scenes, the A2A edges that arrive at the ego (source track,
   ``[dx, dy, cos, sin]`` in the ego's frame), the key agent's last history rows (its own frame)
@@ -45,6 +45,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -52,6 +54,8 @@ from typing import Any
 import numpy as np
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
+#: the interaction study's run-name option that trains and scores on capped A2A graphs
+GRAPH_CAP = "a2a_near"
 
 
 def _probe_graphs(families: list[str], seed: int, n: int) -> list[tuple[str, Any, Any]]:
@@ -179,8 +183,6 @@ def cmd_hedge(args: argparse.Namespace) -> None:
         result[fam] = row
         print(fam, json.dumps(row), flush=True)
     if args.out:
-        from pathlib import Path
-
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
 
 
@@ -244,8 +246,6 @@ def cmd_mlp(args: argparse.Namespace) -> None:
                        "steps", "batch", "seed")}  # fmt: skip
     result["wall_s"] = time.perf_counter() - t0
     if args.out:
-        from pathlib import Path
-
         Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
 
 
@@ -274,6 +274,7 @@ def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, 
     one's mean travel per outcome (``truth_reacts``, ``mean_free``, ...)."""
     from sparmodel import predict_all
 
+    _check_pairs(pairs)
     travel: dict[str, dict[bool, np.ndarray]] = {
         "truth": {},
         "mean": {},
@@ -288,7 +289,14 @@ def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, 
         truth = np.stack(
             [t.xy()[p.ego, c + 80] for t, (p, _), c in zip(tr, rows, cur, strict=True)]
         )
-        assert preds.trajectories.shape[0] == len(rows), "one prediction per probe (its ego)"
+        ids = [
+            (p.scenario.scenario_id, int(t.object_id[p.ego]))
+            for t, (p, _) in zip(tr, rows, strict=True)
+        ]
+        if list(zip(preds.scenario_id, preds.object_id.tolist(), strict=True)) != ids:
+            raise ValueError("reaction: the predictions are not one per probe's ego, in order")
+        if not all(t.valid[p.ego, c + 80] for t, (p, _), c in zip(tr, rows, cur, strict=True)):
+            raise ValueError("reaction: a probe's ego has no valid state at 8 s")
         modes = _travel(preds.trajectories, start[:, None])  # [n, M]
         w = preds.scores / preds.scores.sum(1, keepdims=True)
         travel["truth"][inter] = np.hypot(*(truth - start).T)
@@ -298,20 +306,34 @@ def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, 
     out = {k: float(np.mean(v[False] - v[True])) for k, v in travel.items()}
     for k, v in travel.items():
         out.update({f"{k}_reacts": float(np.mean(v[True])), f"{k}_free": float(np.mean(v[False]))})
-    out.update({f"{k}_ratio": out[k] / out["truth"] for k in ("mean", "top1")})
+    out.update({f"{k}_ratio": out[k] / out["truth"] if out["truth"] else math.nan
+                for k in ("mean", "top1")})  # fmt: skip
     return out
 
 
-def cmd_reaction(args: argparse.Namespace) -> None:
-    import re
+def _check_pairs(pairs: dict[bool, list[tuple[Any, Any]]]) -> None:
+    """ValueError unless ``pairs[True][i]`` and ``pairs[False][i]`` are one probe both ways."""
+    for (a, _), (b, _) in zip(pairs[True], pairs[False], strict=True):
+        if a.scenario.scenario_id != b.scenario.scenario_id or not a.interacts or b.interacts:
+            raise ValueError(
+                f"reaction: {a.scenario.scenario_id} and {b.scenario.scenario_id} are not one "
+                "probe with and without the reaction"
+            )
 
+
+def cmd_reaction(args: argparse.Namespace) -> None:
     from sparmodel import load_model
+
+    labels = [Path(path).parent.name for path in args.models]
+    if len(set(labels)) != len(labels):
+        raise SystemExit("reaction: two --models share a folder name (the label of a run)")
+    if any(GRAPH_CAP in label for label in labels):
+        raise SystemExit(f"reaction: scores on the paper graphs; {GRAPH_CAP}<k> runs saw others")
 
     pairs = {f: reaction_pairs(f, args.seed, args.heldout_probes) for f in args.families}
     result: dict[str, Any] = {}
-    for path in args.models:
+    for path, label in zip(args.models, labels, strict=True):
         model, _ = load_model(path)
-        label = Path(path).parent.name
         result[label] = {f: reaction(model, pairs[f]) for f in args.families}
         print(label, " ".join(f"{f} {r['mean_ratio']:.3f}/{r['top1_ratio']:.3f}"
                               for f, r in result[label].items()), flush=True)  # fmt: skip
@@ -336,7 +358,7 @@ def cmd_reaction(args: argparse.Namespace) -> None:
             "seed": args.seed,
             "heldout_probes": args.heldout_probes,
         }
-        Path(args.out).write_text(json.dumps({"models": result, "setup": setup}, indent=1))
+        Path(args.out).write_text(json.dumps({"models": result, "setup": setup}, indent=1) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

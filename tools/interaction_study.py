@@ -28,7 +28,9 @@ Per trained model it also measures:
   error can be told apart into "missed the reaction" and "reacted for nothing".
 
 ``--keep-runs DIR`` keeps each run's training folder (``DIR/<run>_seed<k>/last.pt``, loaded by
-``sparmodel.load_model``) for diagnostics after the study.
+``sparmodel.load_model``) for diagnostics after the study. A kept folder resumes from its
+``last.pt`` only if it was kept for the same setup (``study_run.json``); one of another setup
+is refused in one line.
 
 Runs execute ``--jobs`` at a time in forked worker processes (one torch thread each) that share
 the graphs built once by the parent; every finished run is written to ``--out`` at once (JSON,
@@ -464,6 +466,27 @@ def run_folder(keep: Path, run: str, seed: int) -> Path:
     return keep / f"{run.replace(':', '_').replace('+', '_')}_seed{seed}"
 
 
+#: what a kept run folder was trained for (a folder of another study is never resumed)
+RUN_MARKER = "study_run.json"
+
+
+def claim_run_folder(keep: Path, run: str, seed: int, setup: dict[str, Any]) -> Path:
+    """Create (or reuse) the kept folder of ``run`` / ``seed``; SystemExit (one line) when it
+    was kept for another study setup, whose ``last.pt`` must not be resumed."""
+    folder = run_folder(keep, run, seed)
+    marker = folder / RUN_MARKER
+    text = json.dumps(setup, sort_keys=True, default=str) + "\n"
+    if marker.exists() and marker.read_text() != text:
+        raise SystemExit(f"--keep-runs: {folder} holds a run of another setup ({marker}); "
+                         "use another DIR")  # fmt: skip
+    folder.mkdir(parents=True, exist_ok=True)
+    if not marker.exists():
+        tmp = marker.with_suffix(".tmp")
+        tmp.write_text(text)
+        tmp.replace(marker)  # atomic: a killed study leaves the marker whole or absent
+    return folder
+
+
 def _train(
     run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
     overrides: dict[str, Any], keep: Path | None = None,
@@ -471,7 +494,7 @@ def _train(
     """``sparmodel.train`` (the demo's CPU recipe) for ``steps`` steps on the training graphs
     in memory, in a temporary run folder or, with ``keep``, in :func:`run_folder` (kept; a
     folder that holds ``last.pt``, e.g. of a killed study, resumes from it, bit-exact);
-    returns (model in eval mode, history of the steps run here)."""
+    returns (model in eval mode, history of the steps run here, ``sparmodel.TrainResult``)."""
     import contextlib
     import tempfile
 
@@ -490,8 +513,8 @@ def _train(
             resume=(Path(tmp) / "last.pt").exists(),
         )  # fmt: skip
         graphs = training_graphs(run, run_graphs(run, _DATA["train"]["graphs"]))
-        model = train(cfg, SceneDataset(graphs), on_step=hist.on_step).model
-    return model.eval(), hist
+        result = train(cfg, SceneDataset(graphs), on_step=hist.on_step)
+    return result.model.eval(), hist, result
 
 
 def train_and_score(
@@ -505,13 +528,15 @@ def train_and_score(
     torch.set_num_threads(1)
     he = {**_DATA["heldout"], "graphs": run_graphs(run, _DATA["heldout"]["graphs"])}
     t0 = time.perf_counter()
-    model, hist = _train(run, seed, steps, batch, lr, preset, overrides, keep)
+    model, hist, result = _train(run, seed, steps, batch, lr, preset, overrides, keep)
     train_s = time.perf_counter() - t0
+    if len(hist.step) < result.global_step:  # resumed: the run's own clock spans the sessions
+        train_s = result.train_time_s
     preds = predict_all(model, he["graphs"], 8)
     rec: dict[str, Any] = {
-        "run": run, "seed": seed, "steps": len(hist.step), "epochs": hist.epochs,
-        "model": model.config.to_dict(),
-        "train_s": train_s, "final_loss": float(np.mean(hist.loss[-20:])),
+        "run": run, "seed": seed, "steps": result.global_step, "epochs": hist.epochs,
+        "model": model.config.to_dict(), "train_s": train_s,
+        "final_loss": float(np.mean(hist.loss[-20:])) if hist.loss else None,
         "metrics": score(preds, he, top1=model.config.mode_scores),
         "smoothness": {name: smoothness(_subset(preds, ids), he) for name, ids in (
             ("normal", _ids(he, lambda g: g == "normal")),
@@ -613,6 +638,9 @@ def main(argv: list[str] | None = None) -> int:
     options = [r for r in args.runs if ":" in r]
     todo = [(r, s) for group in (variants, options) for s in args.seeds for r in group
             if run_key(r, s) not in data["runs"]]  # fmt: skip
+    if args.keep_runs is not None:
+        for r, s in todo:
+            claim_run_folder(args.keep_runs, r, s, {**setup, "run": r, "seed": s})
     t_all = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
         futs = {

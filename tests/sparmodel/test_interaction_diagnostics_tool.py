@@ -51,9 +51,21 @@ def test_a_model_without_a_path_from_agents_shows_no_reaction_and_full_shows_som
     r = tool.reaction(blind, queue_pairs)
     assert r["truth"] > 10.0  # the ego stops behind the stopped or slow leader
     assert r["mean"] == 0.0 and r["top1"] == 0.0 and r["mean_ratio"] == 0.0
-    assert r["truth"] == pytest.approx(r["truth_free"] - r["truth_reacts"])
-    assert r["shortest_reacts"] <= r["mean_reacts"] and r["shortest_free"] <= r["mean_free"]
+    assert r["truth_reacts"] < r["truth_free"] and r["mean_reacts"] == r["mean_free"]
     torch.manual_seed(0)
     full = SparSceneModel(ModelConfig.preset("tiny", variant="full", mode_scores=True)).eval()
     r = tool.reaction(full, queue_pairs)
-    assert r["mean"] != 0.0 and r["mean_ratio"] == pytest.approx(r["mean"] / r["truth"])
+    assert r["mean"] != 0.0
+    # pairs out of step (probe i with the reaction against probe j without) are refused
+    shifted = {True: queue_pairs[True], False: queue_pairs[False][1:] + queue_pairs[False][:1]}
+    with pytest.raises(ValueError, match="are not one probe with and without the reaction"):
+        tool.reaction(full, shifted)
+
+
+def test_reaction_refuses_runs_on_capped_graphs_and_duplicate_labels(tmp_path: Path) -> None:
+    tool = _tool()
+    with pytest.raises(SystemExit, match="a2a_near<k> runs saw others"):
+        tool.main(["reaction", "--models", str(tmp_path / "full_a2a_near8_seed0" / "last.pt")])
+    with pytest.raises(SystemExit, match="share a folder name"):
+        tool.main(["reaction", "--models", str(tmp_path / "a" / "last.pt"),
+                   str(tmp_path / "a" / "best.pt")])  # fmt: skip

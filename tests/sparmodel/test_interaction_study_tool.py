@@ -242,12 +242,13 @@ def test_keep_runs_keeps_a_run_folder_whose_last_checkpoint_is_the_trained_model
                                 GraphConfig.preset("paper")) for i in range(2)]  # fmt: skip
     tool._DATA["train"] = {"graphs": graphs}
     try:
-        model, hist = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
+        model, hist, _ = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
         # a second study (e.g. after a kill) resumes the kept run instead of refusing its folder
-        again, rest = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
+        again, rest, result = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {},
+                                          keep=tmp_path)  # fmt: skip
     finally:
         tool._DATA.clear()
-    assert len(rest.step) == 0
+    assert len(rest.step) == 0 and result.global_step == 1  # the record counts the run's steps
     for name, value in model.state_dict().items():
         assert torch.equal(again.state_dict()[name], value), name
     folder = tool.run_folder(tmp_path, "full:a2a_near8", 0)
@@ -256,3 +257,14 @@ def test_keep_runs_keeps_a_run_folder_whose_last_checkpoint_is_the_trained_model
     assert cfg == model.config
     for name, value in model.state_dict().items():
         assert torch.equal(kept.state_dict()[name], value), name
+
+
+def test_a_kept_run_folder_of_another_setup_is_refused_not_resumed(tmp_path: Path) -> None:
+    tool = _study_tool()
+    setup = {"steps": 4000, "run": "full", "seed": 3}
+    folder = tool.claim_run_folder(tmp_path, "full", 3, setup)
+    assert folder == tool.run_folder(tmp_path, "full", 3) and folder.is_dir()
+    assert tool.claim_run_folder(tmp_path, "full", 3, dict(setup)) == folder  # same setup: reused
+    with pytest.raises(SystemExit, match=r"full_seed3 holds a run of another setup"):
+        tool.claim_run_folder(tmp_path, "full", 3, {**setup, "steps": 400})
+    assert sorted(p.name for p in folder.iterdir()) == [tool.RUN_MARKER]
