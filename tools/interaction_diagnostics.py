@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _study import save_json  # tools/: the studies' atomic JSON writer
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 #: the interaction study's run-name option that trains and scores on capped A2A graphs
@@ -183,7 +184,7 @@ def cmd_hedge(args: argparse.Namespace) -> None:
         result[fam] = row
         print(fam, json.dumps(row), flush=True)
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+        save_json(Path(args.out), result)
 
 
 def _targets(p: Any, g: Any) -> np.ndarray:
@@ -246,7 +247,7 @@ def cmd_mlp(args: argparse.Namespace) -> None:
                        "steps", "batch", "seed")}  # fmt: skip
     result["wall_s"] = time.perf_counter() - t0
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+        save_json(Path(args.out), result)
 
 
 def _travel(trajectories: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -283,20 +284,15 @@ def reaction(model: Any, pairs: dict[bool, list[tuple[Any, Any]]]) -> dict[str, 
     }
     for inter, rows in pairs.items():
         preds = predict_all(model, [g for _, g in rows], 8)
-        tr = [p.scenario.tracks for p, _ in rows]
-        cur = [p.scenario.current_time_index for p, _ in rows]
-        start = np.stack([t.xy()[p.ego, c] for t, (p, _), c in zip(tr, rows, cur, strict=True)])
-        truth = np.stack(
-            [t.xy()[p.ego, c + 80] for t, (p, _), c in zip(tr, rows, cur, strict=True)]
-        )
-        ids = [
-            (p.scenario.scenario_id, int(t.object_id[p.ego]))
-            for t, (p, _) in zip(tr, rows, strict=True)
-        ]
+        probes = [p for p, _ in rows]
+        ids = [(p.scenario.scenario_id, int(p.scenario.tracks.object_id[p.ego])) for p in probes]
         if list(zip(preds.scenario_id, preds.object_id.tolist(), strict=True)) != ids:
             raise ValueError("reaction: the predictions are not one per probe's ego, in order")
-        if not all(t.valid[p.ego, c + 80] for t, (p, _), c in zip(tr, rows, cur, strict=True)):
+        if not all(p.scenario.tracks.valid[p.ego, p.scenario.current_time_index + 80]
+                   for p in probes):  # fmt: skip
             raise ValueError("reaction: a probe's ego has no valid state at 8 s")
+        path = np.stack([_ego_path(p)[0] for p in probes])  # [n, 81, 2]: now, then 80 steps
+        start, truth = path[:, 0], path[:, 80]
         modes = _travel(preds.trajectories, start[:, None])  # [n, M]
         w = preds.scores / preds.scores.sum(1, keepdims=True)
         travel["truth"][inter] = np.hypot(*(truth - start).T)
@@ -330,10 +326,13 @@ def cmd_reaction(args: argparse.Namespace) -> None:
     if any(GRAPH_CAP in label for label in labels):
         raise SystemExit(f"reaction: scores on the paper graphs; {GRAPH_CAP}<k> runs saw others")
 
+    try:  # every checkpoint before any work; a bad one is one line naming it
+        models = [load_model(path)[0] for path in args.models]
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"reaction: {exc}") from None
     pairs = {f: reaction_pairs(f, args.seed, args.heldout_probes) for f in args.families}
     result: dict[str, Any] = {}
-    for path, label in zip(args.models, labels, strict=True):
-        model, _ = load_model(path)
+    for model, label in zip(models, labels, strict=True):
         result[label] = {f: reaction(model, pairs[f]) for f in args.families}
         print(label, " ".join(f"{f} {r['mean_ratio']:.3f}/{r['top1_ratio']:.3f}"
                               for f, r in result[label].items()), flush=True)  # fmt: skip
@@ -358,7 +357,7 @@ def cmd_reaction(args: argparse.Namespace) -> None:
             "seed": args.seed,
             "heldout_probes": args.heldout_probes,
         }
-        Path(args.out).write_text(json.dumps({"models": result, "setup": setup}, indent=1) + "\n")
+        save_json(Path(args.out), {"models": result, "setup": setup})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -97,6 +97,7 @@ from typing import Any
 
 import numpy as np
 from _study import mean_std, save_json, setup_lines
+from womd_io import atomic_write_text
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -481,9 +482,7 @@ def claim_run_folder(keep: Path, run: str, seed: int, setup: dict[str, Any]) -> 
                          "use another DIR")  # fmt: skip
     folder.mkdir(parents=True, exist_ok=True)
     if not marker.exists():
-        tmp = marker.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(marker)  # atomic: a killed study leaves the marker whole or absent
+        atomic_write_text(marker, text, fsync=False)  # a killed study leaves it whole or absent
     return folder
 
 

@@ -17,6 +17,8 @@ TOOLS = Path(__file__).resolve().parents[2] / "tools"
 
 
 def _tool() -> ModuleType:
+    if str(TOOLS) not in sys.path:  # the tool imports tools/_study.py
+        sys.path.insert(0, str(TOOLS))
     spec = importlib.util.spec_from_file_location(
         "interaction_diagnostics", TOOLS / "interaction_diagnostics.py"
     )
@@ -66,6 +68,13 @@ def test_reaction_refuses_runs_on_capped_graphs_and_duplicate_labels(tmp_path: P
     tool = _tool()
     with pytest.raises(SystemExit, match="a2a_near<k> runs saw others"):
         tool.main(["reaction", "--models", str(tmp_path / "full_a2a_near8_seed0" / "last.pt")])
+    junk = tmp_path / "run" / "last.pt"
+    junk.parent.mkdir()
+    junk.write_text("not a checkpoint")
+    with pytest.raises(SystemExit, match=r"reaction: checkpoint .*run/last.pt: not a torch"):
+        tool.main(["reaction", "--models", str(junk)])
+    with pytest.raises(SystemExit, match=r"reaction: checkpoint .*missing/last.pt does not exist"):
+        tool.main(["reaction", "--models", str(tmp_path / "missing" / "last.pt")])
     with pytest.raises(SystemExit, match="share a folder name"):
         tool.main(["reaction", "--models", str(tmp_path / "a" / "last.pt"),
                    str(tmp_path / "a" / "best.pt")])  # fmt: skip
