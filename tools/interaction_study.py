@@ -488,7 +488,7 @@ def claim_run_folder(keep: Path, run: str, seed: int, setup: dict[str, Any]) -> 
 
 def _train(
     run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
-    overrides: dict[str, Any], keep: Path | None = None,
+    overrides: dict[str, Any], keep: Path | None = None, target_weight: float = 1.0,
 ) -> Any:  # fmt: skip
     """``sparmodel.train`` (the demo's CPU recipe) for ``steps`` steps on the training graphs
     in memory, in a temporary run folder or, with ``keep``, in :func:`run_folder` (kept; a
@@ -508,7 +508,7 @@ def _train(
     with folder as tmp:
         cfg = TrainConfig.cpu_budget(
             "in-memory", tmp, preset=preset, variant=variant, model_overrides=fields,
-            max_steps=steps, batch_scenes=batch, lr=lr, seed=seed,
+            max_steps=steps, batch_scenes=batch, lr=lr, seed=seed, target_weight=target_weight,
             resume=(Path(tmp) / "last.pt").exists(),
         )  # fmt: skip
         graphs = training_graphs(run, run_graphs(run, _DATA["train"]["graphs"]))
@@ -518,7 +518,7 @@ def _train(
 
 def train_and_score(
     run: str, seed: int, steps: int, batch: int, lr: float, preset: str,
-    overrides: dict[str, Any], keep: Path | None = None,
+    overrides: dict[str, Any], keep: Path | None = None, target_weight: float = 1.0,
 ) -> dict:  # fmt: skip
     """One run (in a worker): train, score, ablate, attribute, smoothness."""
     import torch
@@ -527,7 +527,9 @@ def train_and_score(
     torch.set_num_threads(1)
     he = {**_DATA["heldout"], "graphs": run_graphs(run, _DATA["heldout"]["graphs"])}
     t0 = time.perf_counter()
-    model, hist, result = _train(run, seed, steps, batch, lr, preset, overrides, keep)
+    model, hist, result = _train(
+        run, seed, steps, batch, lr, preset, overrides, keep, target_weight
+    )
     train_s = time.perf_counter() - t0
     if len(hist.step) < result.global_step:  # resumed: the run's own clock spans the sessions
         train_s = result.train_time_s
@@ -573,6 +575,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=400, help="optimiser steps per run (all runs)")
     ap.add_argument("--batch-scenes", type=int, default=8)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--target-weight", type=float, default=1.0,
+                    help="loss weight of the tracks_to_predict agents (every probe's ego; up "
+                    "to 8 per normal scene) against 1 for the other agents (TrainConfig)")  # fmt: skip
     ap.add_argument("--preset", default="cpu-small", help="ModelConfig preset")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument(
@@ -611,6 +616,10 @@ def main(argv: list[str] | None = None) -> int:
         setup["families"] = args.families
     if args.probe:
         setup["probe"] = args.probe
+    if args.target_weight != 1.0:  # absent from the setups of the earlier rounds
+        if not args.target_weight > 0:
+            raise SystemExit(f"--target-weight must be > 0, got {args.target_weight}")
+        setup["target_weight"] = args.target_weight
     for run in args.runs:
         check_run(run)
     overrides = parse_overrides(args.model)
@@ -644,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
         futs = {
             pool.submit(train_and_score, r, s, args.steps, args.batch_scenes, args.lr,
-                        args.preset, overrides, args.keep_runs): (r, s)
+                        args.preset, overrides, args.keep_runs, args.target_weight): (r, s)
             for r, s in todo
         }  # fmt: skip
         for k, fut in enumerate(as_completed(futs)):

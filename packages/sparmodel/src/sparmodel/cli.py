@@ -98,6 +98,10 @@ def train(
     score_weight: Annotated[
         float | None, _opt("score_weight", "Weight of the mode-score loss (--mode-scores).")
     ] = None,
+    target_weight: Annotated[
+        float | None,
+        _opt("target_weight", "Loss weight of the tracks_to_predict agents (others 1)."),
+    ] = None,
     seed: Annotated[int | None, _opt("seed", "Seed for init and shuffling.")] = None,
     workers: Annotated[int | None, _opt("workers", "DataLoader worker processes.")] = None,
     device: Annotated[str | None, _opt("device", "auto | cpu | cuda.")] = None,
@@ -180,7 +184,7 @@ def train(
 _TRAIN_FLAGS = (
     "cache", "out", "val_cache", "preset", "variant", "mode_scores", "epochs", "max_steps",
     "time_budget_s", "batch_scenes", "max_nodes", "lr", "weight_decay", "min_lr",
-    "warmup_steps", "grad_clip", "score_weight", "seed", "workers", "device", "amp",
+    "warmup_steps", "grad_clip", "score_weight", "target_weight", "seed", "workers", "device", "amp",
     "stop_after", "max_steps_per_epoch", "progress", "logger", "pictures", "keep", "keep_best",
     "checkpoint_minutes", "verify", "allow_partial",
 )  # fmt: skip

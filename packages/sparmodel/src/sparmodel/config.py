@@ -188,7 +188,9 @@ class TrainConfig:
     agents + lanes per batch; ``stop_after`` ends this invocation after that many completed
     epochs (the schedule still spans ``epochs``); ``max_steps_per_epoch`` truncates epochs
     (smoke runs, benchmarks); ``model_overrides`` replace :class:`ModelConfig` fields;
-    ``grad_clip`` 0 turns clipping off. ``logger`` (``tensorboard`` | ``none``) and
+    ``grad_clip`` 0 turns clipping off; ``target_weight`` is the loss weight of the
+    ``tracks_to_predict`` agents against 1 for the other supervised agents (1: the paper's
+    plain mean; :func:`sparmodel.loss.agent_weights`). ``logger`` (``tensorboard`` | ``none``) and
     ``pictures`` (prediction pictures per epoch) are :mod:`sparmodel.tracking`; ``keep``,
     ``keep_best`` (:data:`KEEP_BEST_METRICS`) and ``checkpoint_minutes``
     (a mid-epoch ``last.pt`` every so many minutes) the checkpoint policy. ``verify`` checks
@@ -222,6 +224,7 @@ class TrainConfig:
     warmup_steps: int = 0
     grad_clip: float = 5.0
     score_weight: float = 1.0
+    target_weight: float = 1.0
     seed: int = 0
     workers: int = DEFAULT_WORKERS
     device: str = "auto"
@@ -267,6 +270,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.time_budget_s must be > 0, got {self.time_budget_s}")
         if not self.epochs and self.max_steps is None and self.time_budget_s is None:
             raise ValueError("TrainConfig needs an end: epochs > 0, max_steps or time_budget_s")
+        if not self.target_weight > 0:
+            raise ValueError(f"TrainConfig.target_weight must be > 0, got {self.target_weight}")
         if self.warmup_steps < 0:
             raise ValueError(f"TrainConfig.warmup_steps must be >= 0, got {self.warmup_steps}")
         if self.batch_scenes <= 0:

@@ -54,7 +54,7 @@ from sparmodel.checkpoint import (
 )
 from sparmodel.config import ModelConfig, TrainConfig
 from sparmodel.data import SceneBatchSampler, SceneDataset, make_loader, seed_everything
-from sparmodel.loss import per_mode_errors, supervised_mask, trajectory_loss
+from sparmodel.loss import agent_weights, per_mode_errors, supervised_mask, trajectory_loss
 from sparmodel.model import SparSceneModel, count_parameters
 
 if TYPE_CHECKING:
@@ -239,9 +239,12 @@ def train_step(
     scaler: torch.amp.GradScaler | None = None,
     score_weight: float = 1.0,
     where: str = "",
+    target_weight: float = 1.0,
 ) -> StepStats:
-    """Forward, loss, backward, clip, optimizer step. Raises :class:`NonFiniteLossError`
-    before touching the weights when the (global) loss is not finite."""
+    """Forward, loss, backward, clip, optimizer step (``target_weight``: the loss weight of the
+    ``tracks_to_predict`` agents, :func:`sparmodel.loss.agent_weights`). Raises
+    :class:`NonFiniteLossError` before touching the weights when the (global) loss is not
+    finite."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
     device = batch.device
@@ -257,9 +260,12 @@ def train_step(
         batch.agents.visible,
         out.scores,
         score_weight=score_weight,
+        weights=agent_weights(batch.agents.to_predict, target_weight),
     )
-    reg_sum, n = _all_reduce_sum([float(lo.regression_sum), float(lo.num_supervised)], device)
-    loss_value = reg_sum / max(n, 1.0)
+    reg_sum, n, w_sum = _all_reduce_sum(
+        [float(lo.regression_sum), float(lo.num_supervised), lo.weight_sum], device
+    )
+    loss_value = reg_sum / w_sum if w_sum > 0 else 0.0  # w_sum is n without weights
     if not math.isfinite(loss_value) or not torch.isfinite(lo.loss.detach()).item():
         raise NonFiniteLossError(
             f"non-finite loss ({loss_value}) {where}; scenes of the batch: "
@@ -662,7 +668,7 @@ def _run_epoch(
         lr_now = float(run.optimizer.param_groups[0]["lr"])
         stats = train_step(
             run.ddp_model, batch, run.optimizer, cfg.grad_clip or None, run.amp_dtype,
-            run.scaler, cfg.score_weight,
+            run.scaler, cfg.score_weight, target_weight=cfg.target_weight,
             where=f"at epoch {run.epoch_name(epoch)} step {step} (rank {run.rank}; last good "
             f"checkpoint: {run.saved_path if run.saved_path else 'none'})",
         )  # fmt: skip
