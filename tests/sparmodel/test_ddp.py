@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -24,7 +25,7 @@ def _graphs():
     return [random_graph(i, num_agents=5 + 3 * i, num_lanes=8) for i in range(4)]
 
 
-def _worker(rank: int, init: str, out: str) -> None:
+def _worker(rank: int, init: str, out: str, target_weight: float) -> None:
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
     try:
@@ -34,7 +35,7 @@ def _worker(rank: int, init: str, out: str) -> None:
         opt = make_optimizer(ddp, lr=LR)
         graphs = _graphs()
         batch = collate_scenes(graphs[:1] if rank == 0 else graphs[1:])
-        stats = train_step(ddp, batch, opt, grad_clip=0.5)
+        stats = train_step(ddp, batch, opt, grad_clip=0.5, target_weight=target_weight)
         if rank == 0:
             grads = {n: p.grad.clone() for n, p in model.named_parameters()}
             torch.save({"state": model.state_dict(), "loss": stats.loss, "grads": grads}, out)
@@ -42,21 +43,25 @@ def _worker(rank: int, init: str, out: str) -> None:
         dist.destroy_process_group()
 
 
-def test_two_rank_step_equals_single_process_union(tmp_path):
+# 3.0: the weighted mean divides by the weight sum of both ranks, not by the local one
+@pytest.mark.parametrize("target_weight", [1.0, 3.0])
+def test_two_rank_step_equals_single_process_union(tmp_path, target_weight):
     init = f"file://{tmp_path / 'pg_init'}"
     out = str(tmp_path / "rank0.pt")
     # fork where available: the children inherit the imported modules (spawn re-imports torch
     # and PyG in each child, ~10x slower on a busy machine); the parent runs with one intra-op
     # thread (conftest), so there is no OpenMP pool to break across fork
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    mp.start_processes(_worker, args=(init, out), nprocs=2, join=True, start_method=method)
+    mp.start_processes(_worker, args=(init, out, target_weight), nprocs=2, join=True, start_method=method)
     ddp_result = torch.load(out, weights_only=True)
 
     torch.manual_seed(0)
     model = SparSceneModel(CFG)
     initial = {k: v.clone() for k, v in model.state_dict().items()}
     opt = make_optimizer(model, lr=LR)
-    stats = train_step(model, collate_scenes(_graphs()), opt, grad_clip=0.5)
+    stats = train_step(
+        model, collate_scenes(_graphs()), opt, grad_clip=0.5, target_weight=target_weight
+    )
     assert abs(stats.loss - ddp_result["loss"]) < 1e-6 * max(1.0, stats.loss)
     for n, p in model.named_parameters():  # all-reduced (clipped) gradients agree
         torch.testing.assert_close(ddp_result["grads"][n], p.grad, rtol=1e-5, atol=1e-7)

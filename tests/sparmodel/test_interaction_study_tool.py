@@ -268,3 +268,22 @@ def test_a_kept_run_folder_of_another_setup_is_refused_not_resumed(tmp_path: Pat
     with pytest.raises(SystemExit, match=r"full_seed3 holds a run of another setup"):
         tool.claim_run_folder(tmp_path, "full", 3, {**setup, "steps": 400})
     assert sorted(p.name for p in folder.iterdir()) == [tool.RUN_MARKER]
+
+
+def test_target_weight_reaches_the_training_config_and_a_bad_one_is_refused(
+    tmp_path: Path,
+) -> None:
+    tool = _study_tool()
+    from sparmodel.checkpoint import load_checkpoint
+
+    graphs = [build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario,
+                                GraphConfig.preset("paper")) for i in range(2)]  # fmt: skip
+    tool._DATA["train"] = {"graphs": graphs}
+    try:
+        tool._train("AL+G2", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path, target_weight=5.0)
+    finally:
+        tool._DATA.clear()
+    ckpt = load_checkpoint(tool.run_folder(tmp_path, "AL+G2", 0) / "last.pt")
+    assert json.loads(ckpt["train_config"])["target_weight"] == 5.0
+    with pytest.raises(SystemExit, match="--target-weight must be > 0, got -1.0"):
+        tool.main(["--target-weight", "-1", "--out", "/nonexistent/never-written.json"])

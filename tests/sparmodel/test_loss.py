@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from sparmodel.loss import per_mode_errors, supervised_mask, trajectory_loss
+from sparmodel.loss import agent_weights, per_mode_errors, supervised_mask, trajectory_loss
 
 
 def _smooth_l1(d: float) -> float:
@@ -67,3 +67,41 @@ def test_mode_score_cross_entropy_on_best_mode():
     ce = -torch.log_softmax(scores, -1)[0, 1]
     assert out.best_mode.tolist() == [1]
     assert out.loss.item() == pytest.approx(0.0 + 0.5 * ce.item(), rel=1e-6)
+
+
+def test_agent_weights_rule():
+    ttp = torch.tensor([True, False, True])
+    assert agent_weights(ttp, 1.0) is None  # the paper's mean: no weights at all
+    assert agent_weights(ttp, 4.0).tolist() == [4.0, 1.0, 4.0]
+    for bad in (0.0, -2.0, float("nan")):
+        with pytest.raises(ValueError, match="target_weight must be > 0"):
+            agent_weights(ttp, bad)
+
+
+def test_weighted_loss_is_the_weighted_mean_of_both_terms():
+    """sum_i w_i L_i / sum_i w_i for the regression and the score term; unsupervised agents
+    carry no weight, whatever theirs."""
+    future = torch.zeros(4, 2, 2)
+    valid = torch.tensor([[True, True], [True, True], [True, True], [False, False]])
+    visible = torch.ones(4, dtype=torch.bool)
+    traj = torch.zeros(4, 2, 2, 2)
+    traj[0, :, :, 0] = 0.4  # both modes 0.08
+    traj[1, :, :, 0] = 2.0  # both modes 1.5 (per step 1.5, x only)
+    traj[2, 0, :, 0] = 3.0  # mode 0: 2.5, mode 1: 0 -> best 1
+    traj[3, :, :, 0] = 50.0  # no valid future: not supervised
+    scores = torch.tensor([[0.0, 1.0], [2.0, 0.0], [0.5, 0.5], [9.0, 9.0]])
+    weights = torch.tensor([3.0, 1.0, 1.0, 100.0])
+    out = trajectory_loss(traj, future, valid, visible, scores, 0.5, weights=weights)
+    ce = -torch.log_softmax(scores, -1)
+    best = out.best_mode.tolist()
+    assert best == [0, 0, 1]
+    ces = [ce[i, b].item() for i, b in enumerate(best)]
+    reg = 3 * 0.08 + 1.5 + 0.0
+    want = (reg + 0.5 * (3 * ces[0] + ces[1] + ces[2])) / 5.0
+    assert out.loss.item() == pytest.approx(want, rel=1e-6)
+    assert out.weight_sum == 5.0 and out.num_supervised == 3
+    assert out.regression_sum.item() == pytest.approx(reg)
+    plain = trajectory_loss(traj, future, valid, visible, scores, 0.5)
+    ones = trajectory_loss(traj, future, valid, visible, scores, 0.5, weights=torch.ones(4))
+    assert ones.loss.item() == pytest.approx(plain.loss.item(), rel=1e-7)
+    assert plain.weight_sum == 3.0 and plain.loss.item() != pytest.approx(want)

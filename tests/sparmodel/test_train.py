@@ -210,3 +210,35 @@ def test_train_cli_defaults_are_the_train_config_defaults():
         assert params[name].show_default == shown, name
         assert params[name].default is None, name  # unset flags leave the dataclass default
     assert (params["preset"].show_default, params["workers"].show_default) == ("paper", "2")
+
+
+def test_target_weight_reweights_the_step_and_reaches_the_training_loop(tmp_path, small_graphs):
+    """train_step's loss is sum_i w_i L_i / sum_i w_i with w = target_weight on the
+    tracks_to_predict agents; TrainConfig.target_weight reaches the loop; 1 is the plain mean."""
+    from sparmodel.loss import per_mode_errors, supervised_mask
+
+    batch = collate_scenes([random_graph(i, num_agents=7, num_lanes=8) for i in range(3)])
+    a = batch.agents
+    sup = supervised_mask(a.visible, a.future_valid)
+    ttp = a.to_predict[sup]
+    assert 0 < int(ttp.sum()) < int(sup.sum())  # both kinds in the batch
+    losses = {}
+    for w in (1.0, 4.0):
+        torch.manual_seed(0)
+        model = SparSceneModel(ModelConfig.preset("tiny"))
+        with torch.no_grad():
+            out = model.eval()(batch)
+            per = per_mode_errors(out.trajectories[sup], a.future[sup], a.future_valid[sup])
+            per = per.min(-1).values
+        weights = torch.where(ttp, w, 1.0)
+        step = train_step(model, batch, make_optimizer(model), target_weight=w)
+        want = float((per * weights).sum() / weights.sum())
+        assert step.loss == pytest.approx(want, rel=1e-5)
+        losses[w] = step.loss
+    assert losses[4.0] != pytest.approx(losses[1.0], rel=1e-3)
+    ds = SceneDataset(small_graphs)
+    plain = train(_cfg(tmp_path / "plain", epochs=1), ds)
+    weighted = train(_cfg(tmp_path / "weighted", epochs=1, target_weight=5.0), ds)
+    assert plain.metrics[0]["train_loss"] != weighted.metrics[0]["train_loss"]
+    with pytest.raises(ValueError, match="target_weight must be > 0"):
+        TrainConfig(cache="c", out="o", epochs=1, target_weight=0.0)
