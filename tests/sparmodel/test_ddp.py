@@ -52,7 +52,9 @@ def test_two_rank_step_equals_single_process_union(tmp_path, target_weight):
     # and PyG in each child, ~10x slower on a busy machine); the parent runs with one intra-op
     # thread (conftest), so there is no OpenMP pool to break across fork
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    mp.start_processes(_worker, args=(init, out, target_weight), nprocs=2, join=True, start_method=method)
+    mp.start_processes(
+        _worker, args=(init, out, target_weight), nprocs=2, join=True, start_method=method
+    )
     ddp_result = torch.load(out, weights_only=True)
 
     torch.manual_seed(0)
