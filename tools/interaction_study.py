@@ -604,11 +604,19 @@ def main(argv: list[str] | None = None) -> int:
                     "loads with sparmodel.load_model; diagnostics)")  # fmt: skip
     ap.add_argument("--markdown", action="store_true", help="print the result tables")
     ap.add_argument("--only-markdown", action="store_true", help="print tables, train nothing")
+    ap.add_argument("--against", type=Path, default=None, metavar="JSON",
+                    help="with --only-markdown: also each run against the same run and seed "
+                    "of this other study JSON (e.g. another recipe)")  # fmt: skip
     args = ap.parse_args(argv)
 
     data = _load(args.out)
     if args.only_markdown:
         print(markdown(data))
+        if args.against is not None:
+            if not args.against.is_file():
+                raise SystemExit(f"--against: no study JSON at {args.against}")
+            other = json.loads(args.against.read_text())
+            print("\n".join(against_lines(data, other, args.against.name)))
         return 0
     setup = {k: getattr(args, k) for k in ("train_normal", "train_probes", "heldout_normal",
              "heldout_probes", "data_seed", "steps", "batch_scenes", "lr", "preset")}  # fmt: skip
@@ -842,16 +850,46 @@ def paired_gaps(runs: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
              "", "| pair | seeds | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]  # fmt: skip
     header = len(lines)
     for a, b in (*PAIRS, *((o, v) for o in optioned for v in RUNS)):
-        seeds = sorted({s for r, s in fde if r == a} & {s for r, s in fde if r == b})
-        if not seeds:
-            continue
-        cells = []
-        for c in cols:
-            gap = np.array([fde[a, s][c]["min_fde"] - fde[b, s][c]["min_fde"] for s in seeds])
-            ref = np.mean([fde[b, s][c]["min_fde"] for s in seeds])
-            each = " ".join(f"{g:+.2f}" for g in gap)
-            cells.append(f"{gap.mean():+.3f} ({100 * gap.mean() / ref:+.1f} %) [{each}]")
-        lines.append(f"| {a} - {b} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |")
+        row = _gap_row(f"{a} - {b}", _by_seed(fde, a), _by_seed(fde, b), cols)
+        lines += [row] if row else []
+    return [*lines, ""] if len(lines) > header else []
+
+
+def _by_seed(fde: dict[tuple[str, int], Any], run: str) -> dict[int, Any]:
+    return {s: m for (r, s), m in fde.items() if r == run}
+
+
+def _gap_row(label: str, a: dict[int, Any], b: dict[int, Any], cols: tuple[str, ...]) -> str:
+    """One table row of per-seed minFDE@8s gaps ``a - b`` over the seeds both have ("" if
+    none): the mean (m), relative to ``b``'s mean, and each seed's gap."""
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return ""
+    cells = []
+    for c in cols:
+        gap = np.array([a[s][c]["min_fde"] - b[s][c]["min_fde"] for s in seeds])
+        ref = np.mean([b[s][c]["min_fde"] for s in seeds])
+        each = " ".join(f"{g:+.2f}" for g in gap)
+        cells.append(f"{gap.mean():+.3f} ({100 * gap.mean() / ref:+.1f} %) [{each}]")
+    return f"| {label} | {','.join(map(str, seeds))} | " + " | ".join(cells) + " |"
+
+
+def against_lines(data: dict[str, Any], other: dict[str, Any], name: str) -> list[str]:
+    """Table lines: every run of ``data`` against the same run of another study ``other``
+    (e.g. the same variants trained with another recipe), paired by seed, minFDE@8s gaps."""
+    mine = {(x["run"], x["seed"]): x["metrics"] for x in data.get("runs", {}).values()}
+    theirs = {(x["run"], x["seed"]): x["metrics"] for x in other.get("runs", {}).values()}
+    present = set((data.get("reference") or {}).get("cv", {})) or {
+        c for m in mine.values() for c in m
+    }
+    cols = tuple(c for c in (*GROUPS, "overall") if c in present)
+    lines = [f"Paired by seed against {name}, minFDE@8s difference (m; relative to {name}; "
+             "each seed's gap):", "", "| run | seeds | " + " | ".join(cols) + " |",
+             "|---|---|" + "---|" * len(cols)]  # fmt: skip
+    header = len(lines)
+    for run in [r for r in (*RUNS, *sorted({r for r, _ in mine} - set(RUNS)))]:
+        row = _gap_row(run, _by_seed(mine, run), _by_seed(theirs, run), cols)
+        lines += [row] if row else []
     return [*lines, ""] if len(lines) > header else []
 
 

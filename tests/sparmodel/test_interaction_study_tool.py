@@ -96,6 +96,33 @@ def test_paired_gaps_pair_runs_by_seed() -> None:
                     "| full:a2a_near8 - AL+G2 | 1 | -1.500 (-42.9 %) [-1.50] |"]  # fmt: skip
 
 
+def test_against_pairs_each_run_with_the_same_run_and_seed_of_another_study(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tool = _study_tool()
+
+    def study(*runs: tuple[str, int, float]) -> dict:
+        return {"runs": {tool.run_key(r, s): {"run": r, "seed": s,
+                "metrics": {"overall": {"min_fde": f}}} for r, s, f in runs}}  # fmt: skip
+
+    mine = study(("full", 0, 1.5), ("full", 1, 2.0), ("AL+G2", 0, 2.0))
+    other = study(("full", 0, 2.0), ("full", 1, 2.0), ("full", 2, 9.0), ("AL+G12", 0, 1.0))
+    lines = tool.against_lines(mine, other, "old.json")
+    # full: seeds 0 and 1 only (seed 2 is not in mine); AL+G2 and AL+G12 have no partner
+    assert [line for line in lines if line.startswith("| ")][1:] == [
+        "| full | 0,1 | -0.250 (-12.5 %) [-0.50 +0.00] |"
+    ]
+    assert tool.against_lines(mine, study(("AL+G12", 0, 1.0)), "x") == []
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(mine))
+    b.write_text(json.dumps(other))
+    monkeypatch.setattr(tool, "markdown", lambda data: "")  # the records here are partial
+    assert tool.main(["--out", str(a), "--only-markdown", "--against", str(b)]) == 0
+    assert "| full | 0,1 | -0.250 (-12.5 %)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--against: no study JSON at"):
+        tool.main(["--out", str(a), "--only-markdown", "--against", str(tmp_path / "no")])
+
+
 def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
     tool = _study_tool()
     cfg = GraphConfig.preset("paper")
