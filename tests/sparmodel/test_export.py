@@ -11,7 +11,7 @@ import torch
 from graph_factory import random_graph
 from scenegraph.collate import collate
 from sparmodel.batch import GraphBatch
-from sparmodel.checkpoint import save_checkpoint
+from sparmodel.checkpoint import UnverifiedCheckpointWarning, save_checkpoint
 from sparmodel.config import ModelConfig
 from sparmodel.export import (
     ExportError,
@@ -112,7 +112,9 @@ def test_export_of_another_version_is_one_line(tmp_path, exported):
         raw, model={k.replace("decoders.", "heads."): v for k, v in raw["model"].items()}
     )
     torch.save(renamed, tmp_path / "old.pt")
-    res = runner.invoke(app, ["export", str(tmp_path / "old.pt"), "--out", str(tmp_path / "y")])
+    # a hand-made checkpoint has no sidecar: the warning says its content is not checked
+    with pytest.warns(UnverifiedCheckpointWarning, match="no sidecar old.pt.json"):
+        res = runner.invoke(app, ["export", str(tmp_path / "old.pt"), "--out", str(tmp_path / "y")])
     assert res.exit_code == 1 and "another model version" in res.output
     assert "missing decoders." in res.output and len(res.output.strip().splitlines()) == 1
     with pytest.raises(ExportError, match="not a sparmodel export folder"):
