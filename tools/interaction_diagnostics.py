@@ -53,10 +53,7 @@ from typing import Any
 
 import numpy as np
 from _study import save_json  # tools/: the studies' atomic JSON writer
-
-FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
-#: the interaction study's run-name option that trains and scores on capped A2A graphs
-GRAPH_CAP = "a2a_near"
+from interaction_study import FAMILIES, GRAPH_OPTION_PREFIX  # tools/: the study's run names
 
 
 def _probe_graphs(families: list[str], seed: int, n: int) -> list[tuple[str, Any, Any]]:
@@ -323,8 +320,10 @@ def cmd_reaction(args: argparse.Namespace) -> None:
     labels = [Path(path).parent.name for path in args.models]
     if len(set(labels)) != len(labels):
         raise SystemExit("reaction: two --models share a folder name (the label of a run)")
-    if any(GRAPH_CAP in label for label in labels):
-        raise SystemExit(f"reaction: scores on the paper graphs; {GRAPH_CAP}<k> runs saw others")
+    if any(GRAPH_OPTION_PREFIX in label for label in labels):
+        raise SystemExit(
+            f"reaction: scores on the paper graphs; {GRAPH_OPTION_PREFIX}<k> runs saw others"
+        )
 
     try:  # every checkpoint before any work; a bad one is one line naming it
         models = [load_model(path)[0] for path in args.models]

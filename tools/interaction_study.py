@@ -624,9 +624,9 @@ def main(argv: list[str] | None = None) -> int:
         setup["families"] = args.families
     if args.probe:
         setup["probe"] = args.probe
+    if not args.target_weight > 0:
+        raise SystemExit(f"--target-weight must be > 0, got {args.target_weight}")
     if args.target_weight != 1.0:  # absent from the setups of the earlier rounds
-        if not args.target_weight > 0:
-            raise SystemExit(f"--target-weight must be > 0, got {args.target_weight}")
         setup["target_weight"] = args.target_weight
     for run in args.runs:
         check_run(run)
@@ -686,6 +686,14 @@ def main(argv: list[str] | None = None) -> int:
 # --------------------------------------------------------------------------- tables
 
 
+def columns(data: dict[str, Any]) -> tuple[str, ...]:
+    """The table columns of a study JSON: the groups it scores (:data:`GROUPS`), then overall."""
+    ref = data.get("reference") or {}
+    present = set(ref["cv"]) if ref else {c for x in data.get("runs", {}).values()
+                                          for c in x["metrics"]}  # fmt: skip
+    return tuple(c for c in (*GROUPS, "overall") if c in present)
+
+
 def markdown(data: dict[str, Any]) -> str:
     """The result tables of a study JSON."""
     runs = list(data.get("runs", {}).values())
@@ -695,9 +703,8 @@ def markdown(data: dict[str, Any]) -> str:
     names = [r for r in ("full", "AL+G12", "AL+G2") if any(x["run"] == r for x in runs)]
     names += sorted({x["run"] for x in runs} - set(names))
     top1 = any("top1_fde" in x["metrics"].get("overall", {}) for x in runs)
-    present = set(ref["cv"]) if ref else {c for x in runs for c in x["metrics"]}
-    cols = tuple(c for c in (*GROUPS, "overall") if c in present)
-    fams = tuple(c for c in FAMILIES if c in present)
+    cols = columns(data)
+    fams = tuple(c for c in FAMILIES if c in cols)
     tables = [("min_fde", "minFDE@8s (m)"), ("miss_rate", "miss rate @8s")]
     if top1:
         tables += [("top1_fde", "most likely mode (top-1) FDE@8s (m)"),
@@ -879,15 +886,12 @@ def against_lines(data: dict[str, Any], other: dict[str, Any], name: str) -> lis
     (e.g. the same variants trained with another recipe), paired by seed, minFDE@8s gaps."""
     mine = {(x["run"], x["seed"]): x["metrics"] for x in data.get("runs", {}).values()}
     theirs = {(x["run"], x["seed"]): x["metrics"] for x in other.get("runs", {}).values()}
-    present = set((data.get("reference") or {}).get("cv", {})) or {
-        c for m in mine.values() for c in m
-    }
-    cols = tuple(c for c in (*GROUPS, "overall") if c in present)
+    cols = columns(data)
     lines = [f"Paired by seed against {name}, minFDE@8s difference (m; relative to {name}; "
              "each seed's gap):", "", "| run | seeds | " + " | ".join(cols) + " |",
              "|---|---|" + "---|" * len(cols)]  # fmt: skip
     header = len(lines)
-    for run in [r for r in (*RUNS, *sorted({r for r, _ in mine} - set(RUNS)))]:
+    for run in (*RUNS, *sorted({r for r, _ in mine} - set(RUNS))):
         row = _gap_row(run, _by_seed(mine, run), _by_seed(theirs, run), cols)
         lines += [row] if row else []
     return [*lines, ""] if len(lines) > header else []

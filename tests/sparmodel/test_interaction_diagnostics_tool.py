@@ -17,7 +17,7 @@ TOOLS = Path(__file__).resolve().parents[2] / "tools"
 
 
 def _tool() -> ModuleType:
-    if str(TOOLS) not in sys.path:  # the tool imports tools/_study.py
+    if str(TOOLS) not in sys.path:  # the tool imports tools/_study.py and interaction_study.py
         sys.path.insert(0, str(TOOLS))
     spec = importlib.util.spec_from_file_location(
         "interaction_diagnostics", TOOLS / "interaction_diagnostics.py"

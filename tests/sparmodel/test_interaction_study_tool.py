@@ -6,9 +6,11 @@ keyword arrays)."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -259,22 +261,29 @@ def test_outcome_table_lists_runs_scored_per_outcome_and_skips_older_runs() -> N
     assert tool.outcome_lines([old], ["AL+G2"], {}, ("queue",)) == []
 
 
+@contextlib.contextmanager
+def _queue_training_split(tool: ModuleType) -> Iterator[None]:
+    """The study tool's training split set to two queue probes while the block runs."""
+    tool._DATA["train"] = {"graphs": [
+        build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario,
+                          GraphConfig.preset("paper")) for i in range(2)]}  # fmt: skip
+    try:
+        yield
+    finally:
+        tool._DATA.clear()
+
+
 def test_keep_runs_keeps_a_run_folder_whose_last_checkpoint_is_the_trained_model(
     tmp_path: Path,
 ) -> None:
     tool = _study_tool()
     from sparmodel import load_model
 
-    graphs = [build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario,
-                                GraphConfig.preset("paper")) for i in range(2)]  # fmt: skip
-    tool._DATA["train"] = {"graphs": graphs}
-    try:
+    with _queue_training_split(tool):
         model, hist, _ = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path)
         # a second study (e.g. after a kill) resumes the kept run instead of refusing its folder
         again, rest, result = tool._train("full:a2a_near8", 0, 1, 2, 1e-3, "tiny", {},
                                           keep=tmp_path)  # fmt: skip
-    finally:
-        tool._DATA.clear()
     assert len(rest.step) == 0 and result.global_step == 1  # the record counts the run's steps
     for name, value in model.state_dict().items():
         assert torch.equal(again.state_dict()[name], value), name
@@ -303,13 +312,8 @@ def test_target_weight_reaches_the_training_config_and_a_bad_one_is_refused(
     tool = _study_tool()
     from sparmodel.checkpoint import load_checkpoint
 
-    graphs = [build_scene_graph(generate_probe(0, ProbeConfig.preset("queue"), i).scenario,
-                                GraphConfig.preset("paper")) for i in range(2)]  # fmt: skip
-    tool._DATA["train"] = {"graphs": graphs}
-    try:
+    with _queue_training_split(tool):
         tool._train("AL+G2", 0, 1, 2, 1e-3, "tiny", {}, keep=tmp_path, target_weight=5.0)
-    finally:
-        tool._DATA.clear()
     ckpt = load_checkpoint(tool.run_folder(tmp_path, "AL+G2", 0) / "last.pt")
     assert json.loads(ckpt["train_config"])["target_weight"] == 5.0
     with pytest.raises(SystemExit, match="--target-weight must be > 0, got -1.0"):
