@@ -51,6 +51,18 @@ def save_json(path: Path, data: dict[str, Any], merge: tuple[str, ...] = ()) -> 
         atomic_write_text(path, text, fsync=False)
 
 
+def read_json(path: Path, what: str) -> dict[str, Any]:
+    """A results JSON as a dict; a file that cannot be read or is not a JSON object is one line
+    (``SystemExit``) naming ``what`` (the option) and the file."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"{what}: cannot read {path} as a study JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise SystemExit(f"{what}: {path} is not a study JSON (not a JSON object)")
+    return data
+
+
 def mean_std(values: list[float | None]) -> str:
     """A table cell: ``mean ± sample std`` of the finite ``values`` (``-`` when none, the value
     alone when one), three decimals."""

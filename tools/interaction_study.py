@@ -96,7 +96,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _study import mean_std, save_json, setup_lines
+from _study import mean_std, read_json, save_json, setup_lines
 from womd_io import atomic_write_text
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
@@ -561,7 +561,7 @@ def train_and_score(
 
 def _load(path: Path) -> dict[str, Any]:
     if path.exists():
-        return json.loads(path.read_text())
+        return read_json(path, "--out")
     return {"runs": {}, "reference": None, "setup": {}}
 
 
@@ -611,11 +611,11 @@ def main(argv: list[str] | None = None) -> int:
 
     data = _load(args.out)
     if args.only_markdown:
+        if args.against is not None and not args.against.is_file():
+            raise SystemExit(f"--against: no study JSON at {args.against}")
+        other = read_json(args.against, "--against") if args.against is not None else None
         print(markdown(data))
-        if args.against is not None:
-            if not args.against.is_file():
-                raise SystemExit(f"--against: no study JSON at {args.against}")
-            other = json.loads(args.against.read_text())
+        if other is not None:
             print("\n".join(against_lines(data, other, args.against.name)))
         return 0
     setup = {k: getattr(args, k) for k in ("train_normal", "train_probes", "heldout_normal",

@@ -123,6 +123,15 @@ def test_against_pairs_each_run_with_the_same_run_and_seed_of_another_study(
     assert "| full | 0,1 | -0.250 (-12.5 %)" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--against: no study JSON at"):
         tool.main(["--out", str(a), "--only-markdown", "--against", str(tmp_path / "no")])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{bad")
+    with pytest.raises(SystemExit, match=r"--against: cannot read .*bad.json as a study JSON"):
+        tool.main(["--out", str(a), "--only-markdown", "--against", str(bad)])
+    with pytest.raises(SystemExit, match=r"--out: cannot read .*bad.json as a study JSON"):
+        tool.main(["--out", str(bad), "--only-markdown"])
+    bad.write_text("[1, 2]")
+    with pytest.raises(SystemExit, match=r"--out: .*bad.json is not a study JSON"):
+        tool.main(["--out", str(bad), "--only-markdown"])
 
 
 def test_a2a_half_removes_a2a_from_every_other_training_scene_only() -> None:
