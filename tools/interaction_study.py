@@ -88,6 +88,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -98,6 +99,7 @@ from typing import Any
 import numpy as np
 from _study import mean_std, read_json, save_json, setup_lines
 from womd_io import atomic_write_text
+from womd_io.workers import exit_with_parent
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)
@@ -658,7 +660,9 @@ def main(argv: list[str] | None = None) -> int:
         for r, s in todo:
             claim_run_folder(args.keep_runs, r, s, {**setup, "run": r, "seed": s})
     t_all = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork")) as pool:
+    # a worker ends with the study (kill -9 included) instead of training on into --keep-runs
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("fork"),
+                             initializer=exit_with_parent, initargs=(os.getpid(),)) as pool:  # fmt: skip
         futs = {
             pool.submit(train_and_score, r, s, args.steps, args.batch_scenes, args.lr,
                         args.preset, overrides, args.keep_runs, args.target_weight): (r, s)

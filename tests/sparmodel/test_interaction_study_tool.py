@@ -327,3 +327,46 @@ def test_target_weight_reaches_the_training_config_and_a_bad_one_is_refused(
     assert json.loads(ckpt["train_config"])["target_weight"] == 5.0
     with pytest.raises(SystemExit, match="--target-weight must be > 0, got -1.0"):
         tool.main(["--target-weight", "-1", "--out", "/nonexistent/never-written.json"])
+
+
+def test_a_killed_study_leaves_no_worker_training_on(tmp_path: Path) -> None:
+    """kill -9 of the study's process ends its pool workers too (womd_io.workers), so no
+    orphan trains on into the --keep-runs folder that a rerun resumes from."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    cmd = [sys.executable, str(TOOLS / "interaction_study.py"), "--steps", "100000",
+           "--train-normal", "0", "--train-probes", "1", "--heldout-normal", "0",
+           "--heldout-probes", "1", "--families", "queue", "--jobs", "1", "--runs", "AL+G2",
+           "--seeds", "0", "--preset", "tiny", "--out", str(tmp_path / "s.json"),
+           "--keep-runs", str(tmp_path / "kept")]  # fmt: skip
+    study = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        path = Path(f"/proc/{study.pid}/task/{study.pid}/children")
+        return [int(x) for x in path.read_text().split()] if path.exists() else []
+
+    started = tmp_path / "kept" / "AL_G2_seed0" / "run.toml"  # written by the worker's train
+    try:
+        deadline = time.monotonic() + 120
+        while not (started.exists() and children()) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = children()
+        assert started.exists() and workers, "the study started no training worker"
+    finally:
+        study.send_signal(signal.SIGKILL)
+        study.wait()
+
+    def alive() -> list[int]:
+        return [w for w in workers if Path(f"/proc/{w}").exists()
+                and Path(f"/proc/{w}/stat").read_text().split()[2] != "Z"]  # fmt: skip
+
+    deadline = time.monotonic() + 10
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = alive()
+    for w in left:  # do not leave an orphan behind when the test fails
+        os.kill(w, signal.SIGKILL)
+    assert left == []
