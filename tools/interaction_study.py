@@ -98,8 +98,7 @@ from typing import Any
 
 import numpy as np
 from _study import mean_std, read_json, save_json, setup_lines
-from womd_io import atomic_write_text
-from womd_io.workers import exit_with_parent
+from womd_io import atomic_write_text, exit_with_parent
 
 FAMILIES = ("queue", "yield", "crosswalk", "occluded_leader")
 GROUPS = ("normal", *FAMILIES)

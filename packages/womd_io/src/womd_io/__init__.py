@@ -17,7 +17,9 @@ The public API is the names in ``__all__``, imported from the package itself::
   :func:`write_synthetic_shards`, and the interaction probes (:func:`generate_probe`, ...);
 - errors: :class:`ExitCode` and the error kinds every command reports;
 - artifacts: :func:`atomic_path`, :func:`atomic_write_bytes`, :func:`atomic_write_text` (every
-  file the project writes appears complete under its name or not at all).
+  file the project writes appears complete under its name or not at all);
+- worker processes: :func:`exit_with_parent` (a process-pool ``initializer``: a worker ends
+  with its parent, ``kill -9`` included).
 
 The modules (``womd_io.codec``, ``womd_io.wire_decode``, ``womd_io.tables``, ...) are the
 implementation: importable by path for the other packages of the project, but not part of
@@ -77,6 +79,7 @@ if TYPE_CHECKING:
         write_synthetic_split,
     )
     from womd_io.tfrecord import Record, RecordError, iter_records, write_records
+    from womd_io.workers import exit_with_parent
 
 # public name -> defining module; imported on first use (PEP 562) so that ``import womd_io``
 # (and the CLI's --help) does not load numpy, pyarrow and protobuf
@@ -109,6 +112,7 @@ _LAZY = {
         "womd_io.synthetic",
     ),
     **dict.fromkeys(("Record", "RecordError", "iter_records", "write_records"), "womd_io.tfrecord"),
+    "exit_with_parent": "womd_io.workers",
 }  # fmt: skip
 
 
@@ -156,6 +160,7 @@ __all__ = [
     "dataset_shards",
     "decode_scenario",
     "encode_scenario",
+    "exit_with_parent",
     "generate_probe",
     "generate_scenario",
     "generate_scene",
